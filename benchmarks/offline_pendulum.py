@@ -73,10 +73,12 @@ def make_dataset(n_random: int, n_sac: int, sac_steps: int, seed: int = 0) -> tu
     env = gym.make(ENV_ID)
     env.action_space.seed(seed)
     random_data, random_returns = rollout(env, n_random, lambda _: env.action_space.sample(), seed)
-    sac = SAC("MlpPolicy", gym.make(ENV_ID), learning_rate=1e-3, seed=seed, verbose=0)
-    sac.learn(sac_steps)
-    sac_data, sac_returns = rollout(gym.make(ENV_ID), n_sac, lambda o: sac.predict(o, deterministic=False)[0],
-                                    seed + 1)
+    sac_data, sac_returns = random_data, []
+    if n_sac > 0:
+        sac = SAC("MlpPolicy", gym.make(ENV_ID), learning_rate=1e-3, seed=seed, verbose=0)
+        sac.learn(sac_steps)
+        sac_data, sac_returns = rollout(gym.make(ENV_ID), n_sac, lambda o: sac.predict(o, deterministic=False)[0],
+                                        seed + 1)
     parts = [d for d, n in ((random_data, n_random), (sac_data, n_sac)) if n > 0]
     data = {k: np.concatenate([d[k] for d in parts]) for k in random_data}
     stats = {
@@ -157,7 +159,8 @@ def run_seed(seed: int, lambdas: list[float], args: argparse.Namespace, data: di
                   flush=True)
         RUNS.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({
-            "seed": seed, "lambda": lam, "curve": curve, "final": curve[-1], "model_fit": fit_metrics,
+            "command": args.command, "seed": seed, "lambda": lam, "curve": curve, "final": curve[-1],
+            "model_fit": fit_metrics,
             "model_fit_time_s": fit_time, "dataset": dataset_stats, "settings": settings(args),
             "machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
         }, indent=1))
@@ -193,15 +196,27 @@ def report(command: str, tag: str = "") -> None:
             "predicted_return_mean": float(pred.mean()),
             "gap_predicted_minus_real_mean": float((pred - real).mean()),
             "abs_gap_mean": float(np.abs(pred - real).mean()),
+            "mean_uncertainty_per_step": float(np.mean([r["final"]["mean_uncertainty"] for r in rs])),
         }
     best = max((lam for lam in lambdas if lam > 0), key=lambda lam: table[f"{lam:g}"]["real_return_mean"], default=None)
     goal = None
     if best is not None and 0.0 in lambdas:
         t0, tb = table["0"], table[f"{best:g}"]
-        goal = {"tuned_lambda": best, "real_higher_than_lambda0": tb["real_return_mean"] > t0["real_return_mean"],
+        # paired by seed (same model for every lambda of a seed): is the difference larger than its spread?
+        by_seed = {lam: {r["seed"]: r["final"] for r in runs if r["lambda"] == lam} for lam in (0.0, best)}
+        seeds = sorted(set(by_seed[0.0]) & set(by_seed[best]))
+        d_real = np.array([by_seed[best][s]["real_mean"] - by_seed[0.0][s]["real_mean"] for s in seeds])
+        d_gap = np.array([abs(by_seed[best][s]["predicted_mean"] - by_seed[best][s]["real_mean"])
+                          - abs(by_seed[0.0][s]["predicted_mean"] - by_seed[0.0][s]["real_mean"]) for s in seeds])
+        goal = {"tuned_lambda": best, "chosen_by": "highest mean real return among lambda > 0",
+                "real_higher_than_lambda0": tb["real_return_mean"] > t0["real_return_mean"],
                 "abs_gap_smaller_than_lambda0": tb["abs_gap_mean"] < t0["abs_gap_mean"],
-                "real_at_least_minus_400": tb["real_return_mean"] >= -400}
-    summary = {"benchmark": "offline_pendulum", "env": ENV_ID, "command": command,
+                "real_at_least_minus_400": tb["real_return_mean"] >= -400,
+                "paired_real_difference_per_seed": d_real.round(2).tolist(),
+                "paired_abs_gap_difference_per_seed": d_gap.round(2).tolist(),
+                "overshoot_at_lambda0": t0["gap_predicted_minus_real_mean"] > 0}
+    run_commands = sorted({r.get("command", "") for r in runs})
+    summary = {"benchmark": "offline_pendulum", "env": ENV_ID, "command": command, "run_commands": run_commands,
                "date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": machine(),
                "dataset": runs[0]["dataset"], "settings": runs[0]["settings"], "lambdas_tried": lambdas,
                "results": table, "goal": goal,
@@ -272,6 +287,7 @@ def main() -> None:
     parser.add_argument("--report", action="store_true")
     args = parser.parse_args()
     command = "python " + " ".join(sys.argv)
+    args.command = command
     global RUNS
     if args.tag:
         RUNS = RESULTS / f"offline_pendulum_{args.tag}"

@@ -264,7 +264,7 @@ class _ModelDynamics:
         reward = reward.float()
         if sample.disagreement is not None:
             uncertainty = sample.disagreement.float()
-            penalised = reward - self.penalty_coef * uncertainty  # MOPO, eq. (5): r~ = r - lambda u
+            penalised = reward - self.penalty_coef * uncertainty  # MOPO: r~(s, a) = r(s, a) - lambda u(s, a)
         else:
             uncertainty = th.full_like(reward, float("nan"))
             penalised = reward
