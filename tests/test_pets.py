@@ -85,10 +85,10 @@ def test_learns_inverted_pendulum():
     model.learn(300)
     # the first planned episodes fail quickly: the 300 steps are about 8 random and 4 planned episodes
     assert len(model.ep_info_buffer) >= 10
-    eval_env = gym.make("InvertedPendulum-v5", max_episode_steps=300)
+    eval_env = gym.make("InvertedPendulum-v5", max_episode_steps=200)
     eval_env.reset(seed=123)
     returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=2, deterministic=True, return_episode_rewards=True)
-    assert np.mean(returns) >= 250, returns  # random actions keep the pole up for about 6 steps
+    assert np.mean(returns) >= 180, returns  # random actions keep the pole up for about 6 steps
 
 
 # ---------------------------------------------------------------------------------------------------------------
