@@ -2,10 +2,14 @@
 
 import os
 
+from sb3_mbrl import offline
 from sb3_mbrl.common import envs, tasks
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.callbacks import ImaginationCallback, ModelLearningCallback
+from sb3_mbrl.common.envs import ModelEnv, ModelVecEnv
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPredictionError, fit_dynamics_model
+from sb3_mbrl.dyna import DynaQ
+from sb3_mbrl.dyna_dqn import DynaDQN
 from sb3_mbrl.mbpo import MBPO
 from sb3_mbrl.pets import PETS, MPCPolicy
 
@@ -16,16 +20,21 @@ with open(version_file) as file_handler:
 
 __all__ = [
     "MBPO",
+    "DynaQ",
+    "DynaDQN",
     "PETS",
     "MPCPolicy",
     "EnsembleDynamicsModel",
     "ImaginationCallback",
     "ModelAugmentedReplayBuffer",
+    "ModelEnv",
     "ModelFitError",
     "ModelLearningCallback",
     "ModelPredictionError",
+    "ModelVecEnv",
     "fit_dynamics_model",
     "envs",
+    "offline",
     "tasks",
     "__version__",
 ]
