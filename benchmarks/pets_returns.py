@@ -18,8 +18,10 @@ Usage::
     OMP_NUM_THREADS=1 python benchmarks/pets_returns.py --task inverted_pendulum --seeds 0 1 2
     python benchmarks/pets_returns.py --report
 
-The planner settings are sized for one CPU core (see ``TASKS``; smaller populations and fewer particles than the
-paper's), and they are recorded in every JSON.
+The planner settings are sized for one CPU core (see ``TASKS``; smaller populations, fewer particles and smaller
+models than the paper's), and they are recorded in every JSON. For scale: MPC with the *true* swing-up dynamics
+(``benchmarks/planners_true_dynamics.py``, horizon 25) scores 181 with iCEM (population 200) and 179 with CEM
+(population 400, 5 iterations), so 180 is at the level of a perfect model for these planners.
 """
 
 from __future__ import annotations
@@ -75,7 +77,7 @@ TASKS: dict[str, dict] = {
         env_id="sb3_mbrl/CartPoleSwingUp-v0", budget=15, threshold=180.0, eval_at=[15],
         kwargs=dict(
             ensemble_size=5, n_elites=5, model_hidden_sizes=(200, 200, 200), model_batch_size=64, model_max_epochs=100,
-            model_patience=100, planner="cem", planner_kwargs=dict(population_size=200, iterations=3), horizon=25,
+            model_patience=100, planner="icem", planner_kwargs=dict(population_size=200, iterations=3), horizon=25,
             n_particles=5, propagation="fixed", learning_starts=200, model_train_freq=-1,
         ),
     ),
