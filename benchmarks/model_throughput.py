@@ -6,6 +6,7 @@ and log-variance). Measures, in one run on one torch thread:
 
 - model train steps/s: one Adam step on the Gaussian NLL with a batch of 256 per member;
 - rollout rows/s: one imagined step (``sample``, random elite per row) for 100k rows;
+- the same rollout under ``torch.autocast("cpu", dtype=torch.bfloat16)`` (ours only; off by default in the library);
 - achieved GFLOP/s against a bare batched fp32 matmul of the same shapes (``torch.bmm``, 7 x 256 x 200 x 200 for
   training, 5 x 20k x 200 x 200 for rollouts).
 
@@ -58,13 +59,22 @@ def rollout_flops() -> float:
 
 
 def timeit(fn, repeats: int, inner: int) -> list[float]:
-    fn()  # warm-up
+    """Seconds per call, one value per repeat, in CPU time of this (single-threaded) process.
+
+    CPU time is what is compared: on a shared machine wall time also counts the time the process waits for a core,
+    while CPU time of a one-thread process is what the work costs (both are recorded by :func:`timed`)."""
+    return [c for c, _ in timed(fn, repeats, inner)]
+
+
+def timed(fn, repeats: int, inner: int) -> list[tuple[float, float]]:
+    """(CPU seconds, wall seconds) per call, one pair per repeat, after one warm-up call."""
+    fn()
     out = []
     for _ in range(repeats):
-        start = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         for _ in range(inner):
             fn()
-        out.append((time.perf_counter() - start) / inner)
+        out.append(((time.process_time() - c0) / inner, (time.perf_counter() - t0) / inner))
     return out
 
 
@@ -88,7 +98,14 @@ def ours(repeats: int) -> dict:
     def rollout():
         model.sample(obs, act, propagation="random")
 
-    return {"train_step_s": timeit(train_step, repeats, 20), "rollout_s": timeit(rollout, repeats, 1)}
+    def rollout_bf16():
+        with th.autocast("cpu", dtype=th.bfloat16):
+            model.sample(obs, act, propagation="random")
+
+    train, roll, roll_bf16 = timed(train_step, repeats, 20), timed(rollout, repeats, 1), timed(rollout_bf16, repeats, 1)
+    return {"train_step_s": [c for c, _ in train], "rollout_s": [c for c, _ in roll],
+            "train_step_wall_s": [w for _, w in train], "rollout_wall_s": [w for _, w in roll],
+            "rollout_bf16_s": [c for c, _ in roll_bf16], "rollout_bf16_wall_s": [w for _, w in roll_bf16]}
 
 
 class PerMemberLoop(nn.Module):
@@ -155,13 +172,16 @@ def bare_bmm(repeats: int) -> dict:
 def summarise(raw: dict) -> dict:
     train = statistics.median(raw["train_step_s"])
     roll = statistics.median(raw["rollout_s"])
-    return {
+    out = {
         "train_steps_per_s": 1.0 / train,
         "rollout_rows_per_s": ROWS / roll,
         "train_gflops": train_flops() / train / 1e9,
         "rollout_gflops": rollout_flops() / roll / 1e9,
         "raw": raw,
     }
+    if "rollout_bf16_s" in raw:
+        out["rollout_bf16_rows_per_s"] = ROWS / statistics.median(raw["rollout_bf16_s"])
+    return out
 
 
 def peer(repeats: int) -> dict | None:
@@ -173,9 +193,10 @@ def peer(repeats: int) -> dict | None:
     out = run_peer("mbrl_lib_model.py", "--reps", str(repeats), timeout=1200)
     if out is None:
         return None
-    # GaussianMLP.update (one Adam step) and sample_1d (random_model propagation): the same work as ours
-    train = out["train_model_update"]["steps_per_s"]["mean"]
-    rows = out["rollout_model_sample"]["rows_per_s"]["mean"]
+    # GaussianMLP.update (one Adam step) and sample_1d (random_model propagation): the same work as ours, in CPU
+    # time as ours
+    train = out["train_model_update"]["steps_per_cpu_s"]["mean"]
+    rows = out["rollout_model_sample"]["rows_per_cpu_s"]["mean"]
     return {
         "train_steps_per_s": train,
         "rollout_rows_per_s": rows,
@@ -192,12 +213,16 @@ def plot(results: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = [n for n in ("ours", "per_member_loop", "mbrl_lib") if results.get(n)]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    colors = {"ours": "tab:blue", "ours bf16": "tab:cyan", "per_member_loop": "tab:gray", "mbrl_lib": "tab:orange"}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, key, title in zip(axes, ("train_steps_per_s", "rollout_rows_per_s"),
-                              ("model train steps/s (batch 256/member)", "rollout rows/s (100k rows)"), strict=True):
-        values = [results[n][key] for n in names]
-        ax.bar(names, values, color=["tab:blue", "tab:gray", "tab:orange"][: len(names)])
-        for i, v in enumerate(values):
+                              ("model train steps/CPU-s (batch 256/member)", "rollout rows/CPU-s (100k rows)"),
+                              strict=True):
+        bars = [(n, results[n][key]) for n in names]
+        if key == "rollout_rows_per_s" and "rollout_bf16_rows_per_s" in results["ours"]:
+            bars.insert(1, ("ours bf16", results["ours"]["rollout_bf16_rows_per_s"]))
+        ax.bar([n for n, _ in bars], [v for _, v in bars], color=[colors[n] for n, _ in bars])
+        for i, (_, v) in enumerate(bars):
             ax.text(i, v, f"{v:,.0f}", ha="center", va="bottom")
         ax.set_title(title)
     fig.suptitle("7 x 4x200 ensemble, HalfCheetah sizes, 1 CPU thread")
@@ -228,6 +253,9 @@ def main() -> None:
         if results.get(other):
             ratios[f"train_vs_{other}"] = results["ours"]["train_steps_per_s"] / results[other]["train_steps_per_s"]
             ratios[f"rollout_vs_{other}"] = results["ours"]["rollout_rows_per_s"] / results[other]["rollout_rows_per_s"]
+            ratios[f"rollout_bf16_vs_{other}"] = (
+                results["ours"]["rollout_bf16_rows_per_s"] / results[other]["rollout_rows_per_s"]
+            )
     report = {
         "benchmark": "model_throughput",
         "command": "OMP_NUM_THREADS=1 python benchmarks/model_throughput.py " + " ".join(sys.argv[1:]),
@@ -239,6 +267,9 @@ def main() -> None:
         "flops": {"train_step": train_flops(), "rollout": rollout_flops()},
         "results": results,
         "ratios": ratios,
+        "timing": "CPU time of each single-threaded process (time.process_time), medians over repeats for ours and "
+        "the loop, means for mbrl-lib; wall times are in raw",
+        "loadavg": os.getloadavg(),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "model_throughput.json").write_text(json.dumps(report, indent=2))

@@ -51,7 +51,8 @@ class EnsembleLinear(nn.Module):
     :param n_members: number of ensemble members
     :param in_features: input size
     :param out_features: output size
-    :param weight_decay: L2 coefficient of this layer, applied by :meth:`decay_loss`
+    :param weight_decay: L2 coefficient of this layer (:meth:`decay_loss` is the penalty; the dynamics model applies
+        it as its Adam optimiser's per-layer weight decay, the same gradient step)
     """
 
     def __init__(self, n_members: int, in_features: int, out_features: int, weight_decay: float = 0.0) -> None:
