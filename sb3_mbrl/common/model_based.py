@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
@@ -23,7 +24,12 @@ from sb3_mbrl.common.callbacks import ImaginationCallback, ModelLearningCallback
 from sb3_mbrl.common.models import EnsembleDynamicsModel
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
-from sb3_mbrl.common.utils import BufferActionAdapter, resolve_termination, vec_env_task_key
+from sb3_mbrl.common.utils import (
+    BufferActionAdapter,
+    check_finite_transition,
+    resolve_termination,
+    vec_env_task_key,
+)
 
 
 class ModelBasedMixin(ClearLoadErrorsMixin):
@@ -141,6 +147,26 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
             learning_rate=self.model_learning_rate,
             device=self.device,
         )
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """Refuse NaN/inf observations and rewards before they are stored (and reach the agent's or the model's
+        updates), then store as the host does."""
+        terminal = [info["terminal_observation"] for done, info in zip(dones, infos, strict=True)
+                    if done and info.get("terminal_observation") is not None]
+        check_finite_transition(
+            type(self).__name__, self.num_timesteps,  # type: ignore[attr-defined]
+            observation=self._last_obs, next_observation=new_obs,  # type: ignore[attr-defined]
+            terminal_observation=np.stack(terminal) if terminal else None, reward=reward,
+        )
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)  # type: ignore[misc]
 
     def model_callbacks(self) -> list[BaseCallback]:
         """The model-based schedule, as SB3 callbacks run before every ``train()``."""

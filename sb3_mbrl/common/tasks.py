@@ -112,6 +112,8 @@ def check_fn_output(
         if not th.isfinite(out).all():
             raise FloatingPointError(f"{name} returned NaN or inf rewards; check the reward function.")
         return out
+    if th.is_floating_point(out) and not th.isfinite(out).all():
+        raise FloatingPointError(f"{name} returned NaN or inf termination flags; return a bool tensor.")
     if out.dtype != th.bool:
         if th.is_floating_point(out) or out.dtype in (th.int8, th.int16, th.int32, th.int64, th.uint8):
             out = out != 0

@@ -1,7 +1,11 @@
-"""Helpers shared by the model-based algorithms: task lookup on VecEnvs and termination resolution."""
+"""
+Helpers shared by the model-based algorithms: task lookup on VecEnvs, termination resolution, the checks of
+supported spaces (at construction) and of finite training data (at collection).
+"""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -72,3 +76,139 @@ def resolve_termination(
     if fn is None:
         source = "the learned termination head" if learn_termination else "none (imagined rollouts never terminate)"
     return fn, learn_termination, source
+
+
+SPACE_KINDS = ("model", "continuous", "discrete", "tabular")
+
+
+def _check_observation_space(space: spaces.Space, algo_name: str) -> None:
+    """A flat Box: the dynamics model predicts one state vector."""
+    if isinstance(space, spaces.Box) and len(space.shape) == 1:
+        return
+    prefix = f"{algo_name} needs a flat Box observation space (the dynamics model predicts one state vector), got {space}"
+    if isinstance(space, spaces.Dict):
+        fix = (
+            "wrap the env with sb3_mbrl.common.envs.wrappers.FlattenDictObservation (or "
+            "gymnasium.wrappers.FlattenObservation) to concatenate the Dict entries into one vector"
+        )
+    elif isinstance(space, spaces.Tuple):
+        fix = "wrap the env with gymnasium.wrappers.FlattenObservation to concatenate the Tuple entries into one vector"
+    elif isinstance(space, spaces.Discrete):
+        fix = (
+            "use sb3_mbrl.DynaQ for tabular (Discrete) observations, or one-hot them with "
+            "gymnasium.wrappers.FlattenObservation"
+        )
+    elif isinstance(space, spaces.Box) and (space.dtype == np.uint8 or len(space.shape) == 3):
+        fix = (
+            "image observations are not supported (model-based learning from pixels, i.e. a pixel or latent dynamics "
+            "model, is not implemented): use the env's state observations, or a wrapper that extracts a flat feature "
+            "vector from the images"
+        )
+    elif isinstance(space, spaces.Box):
+        fix = "wrap the env with gymnasium.wrappers.FlattenObservation"
+    else:
+        fix = "wrap the env with an observation wrapper that returns a flat Box (gymnasium.wrappers.FlattenObservation)"
+    raise ValueError(f"{prefix}: {fix}.")
+
+
+def _check_action_space(space: spaces.Space, algo_name: str, kind: str) -> None:
+    if kind == "discrete":
+        if not isinstance(space, spaces.Discrete):
+            raise ValueError(
+                f"{algo_name} supports only Discrete action spaces (DQN acts by argmax over Q-values), got {space}: "
+                "use sb3_mbrl.MBPO (or sb3_mbrl.PETS) for Box actions."
+            )
+        return
+    if kind == "model":
+        if not isinstance(space, (spaces.Box, spaces.Discrete)):
+            raise ValueError(
+                f"{algo_name} supports Box and Discrete action spaces, got {space}: "
+                "wrap the env to expose a Box or Discrete action space."
+            )
+        return
+    # continuous: MBPO (SAC squashes into the bounds) and PETS (the planners sample inside them)
+    if not isinstance(space, spaces.Box):
+        raise ValueError(
+            f"{algo_name} needs a Box action space (continuous actions), got {space}: "
+            "for Discrete actions use sb3_mbrl.DynaDQN (Dyna-style DQN on the same dynamics model)."
+        )
+    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+        raise ValueError(
+            f"{algo_name} needs a bounded Box action space (actions are squashed or sampled inside the bounds), got "
+            f"{space} with infinite bounds: wrap the env in a gymnasium.ActionWrapper whose action_space declares the "
+            "finite range to act in (e.g. one mapping [-1, 1] to that range, as gymnasium.wrappers.RescaleAction does "
+            "for finite bounds); note that gymnasium.wrappers.ClipAction declares an unbounded space, so it cannot be "
+            "the outermost wrapper."
+        )
+
+
+def check_model_based_spaces(
+    observation_space: spaces.Space | None,
+    action_space: spaces.Space | None,
+    algo_name: str,
+    kind: str = "model",
+) -> None:
+    """
+    Raise one clear ``ValueError`` naming the fix when a space is not supported; called at construction by every
+    algorithm (and by :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel`).
+
+    :param observation_space: the env's observation space (None: not checked)
+    :param action_space: the env's action space (None: not checked)
+    :param algo_name: the name used in the message (``"MBPO"``, ``"The dynamics model"``, ...)
+    :param kind: ``"model"`` (flat Box observations, Box or Discrete actions: the dynamics model),
+        ``"continuous"`` (flat Box observations, bounded Box actions: MBPO, PETS),
+        ``"discrete"`` (flat Box observations, Discrete actions: DynaDQN) or
+        ``"tabular"`` (Discrete observations and actions starting at 0: DynaQ)
+    """
+    if kind not in SPACE_KINDS:
+        raise ValueError(f"kind must be one of {SPACE_KINDS}, got {kind!r}")
+    if kind == "tabular":
+        for name, space in (("observation", observation_space), ("action", action_space)):
+            if space is None:
+                continue
+            if not isinstance(space, spaces.Discrete):
+                raise ValueError(
+                    f"{algo_name} is tabular and needs Discrete observation and action spaces, but the {name} space is "
+                    f"{space}. For continuous or image observations use a method with function approximation "
+                    "(a Dyna-style deep method such as DynaDQN, or SB3's DQN), or discretise the observations into "
+                    "a cell index with an observation wrapper."
+                )
+            if int(space.start) != 0:
+                raise ValueError(
+                    f"{algo_name} needs Discrete spaces starting at 0, but the {name} space is {space}: "
+                    "shift it with a wrapper"
+                )
+        return
+    if observation_space is not None:
+        _check_observation_space(observation_space, algo_name)
+    if action_space is not None:
+        _check_action_space(action_space, algo_name, kind)
+
+
+def check_finite_transition(algo_name: str, step: int, **arrays: Any) -> None:
+    """
+    Raise a ``ValueError`` when collected data (observations, rewards) holds NaN or inf, before it is stored and
+    reaches any update (agent or model).
+
+    :param algo_name: the name used in the message
+    :param step: the env step (``num_timesteps``), for the message
+    :param arrays: the named arrays to check (``obs=..., reward=...``), per env along the first axis; None skipped
+    """
+    for name, value in arrays.items():
+        if value is None or isinstance(value, dict):
+            continue
+        array = np.asarray(value)
+        if not np.issubdtype(array.dtype, np.floating) or np.isfinite(array).all():
+            continue
+        envs = _bad_rows(array)
+        raise ValueError(
+            f"{algo_name}: the env returned a NaN/inf {name} at step {step} (env index {envs}); refusing to store it "
+            "and train on it. Fix the env or a wrapper producing it (stable_baselines3.common.vec_env.VecCheckNan "
+            "finds the step that produces it)."
+        )
+
+
+def _bad_rows(array: np.ndarray) -> Sequence[int]:
+    if array.ndim == 0:
+        return [0]
+    return np.flatnonzero(~np.isfinite(array.reshape(array.shape[0], -1)).all(axis=1)).tolist()

@@ -4,13 +4,13 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import LinearSchedule, is_vectorized_observation, safe_mean
 
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
+from sb3_mbrl.common.utils import check_finite_transition, check_model_based_spaces
 from sb3_mbrl.dyna.policies import TabularQPolicy
 from sb3_mbrl.dyna.tabular_model import PriorityQueue, TabularModel
 
@@ -161,18 +161,7 @@ class DynaQ(ClearLoadErrorsMixin, BaseAlgorithm):
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
 
     def _check_env_spaces(self) -> None:
-        for name, space in (("observation", self.observation_space), ("action", self.action_space)):
-            if not isinstance(space, spaces.Discrete):
-                raise ValueError(
-                    f"DynaQ is tabular and needs Discrete observation and action spaces, but the {name} space is "
-                    f"{space}. For continuous or image observations use a method with function approximation "
-                    "(a Dyna-style deep method such as DynaDQN, or SB3's DQN), or discretise the observations into "
-                    "a cell index with an observation wrapper."
-                )
-            if int(space.start) != 0:
-                raise ValueError(
-                    f"DynaQ needs Discrete spaces starting at 0, but the {name} space is {space}: shift it with a wrapper"
-                )
+        check_model_based_spaces(self.observation_space, self.action_space, "DynaQ", kind="tabular")
         if self.n_envs != 1:
             raise ValueError(
                 f"DynaQ learns from a single environment (n_envs=1), got n_envs={self.n_envs}: "
@@ -347,6 +336,7 @@ class DynaQ(ClearLoadErrorsMixin, BaseAlgorithm):
             # The VecEnv has already reset: the true last state of an episode is in the info dict
             next_state = int(infos[0]["terminal_observation"]) if done else int(new_obs[0])
             terminated = done and not infos[0].get("TimeLimit.truncated", False)
+            check_finite_transition("DynaQ", self.num_timesteps, reward=rewards)
             self._train_step(state, action, float(rewards[0]), next_state, terminated)
 
             if done:

@@ -4,7 +4,6 @@ from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
@@ -13,20 +12,10 @@ from stable_baselines3.dqn import DQN
 from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy
 
 from sb3_mbrl.common.model_based import ModelBasedMixin
-from sb3_mbrl.common.models.dynamics import _check_spaces as check_model_spaces
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
+from sb3_mbrl.common.utils import check_model_based_spaces
 
 SelfDynaDQN = TypeVar("SelfDynaDQN", bound="DynaDQN")
-
-
-def check_dyna_dqn_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
-    """Discrete actions (DQN's constraint) and a flat Box observation space (the dynamics model's)."""
-    if not isinstance(action_space, spaces.Discrete):
-        raise ValueError(
-            f"DynaDQN supports only Discrete action spaces (DQN acts by argmax over Q-values), got {action_space}: "
-            "use sb3_mbrl.MBPO for Box actions."
-        )
-    check_model_spaces(observation_space, action_space)
 
 
 class DynaDQN(ModelBasedMixin, DQN):
@@ -190,7 +179,7 @@ class DynaDQN(ModelBasedMixin, DQN):
         if env is not None:
             # make the env here so that a wrong space gets our error, not DQN's assertion
             env = maybe_make_env(env, verbose)
-            check_dyna_dqn_spaces(env.observation_space, env.action_space)
+            check_model_based_spaces(env.observation_space, env.action_space, "DynaDQN", kind="discrete")
         if policy_kwargs is None:
             policy_kwargs = dict(net_arch=[256, 256])
         replay_buffer_class, replay_buffer_kwargs = self._model_based_buffer_args(

@@ -4,6 +4,7 @@ from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
@@ -13,6 +14,7 @@ from stable_baselines3.sac.policies import CnnPolicy, MlpPolicy, MultiInputPolic
 
 from sb3_mbrl.common.model_based import ModelBasedMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
+from sb3_mbrl.common.utils import check_model_based_spaces
 from sb3_mbrl.mbpo.policies import EnsembleCriticSACPolicy
 
 SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
@@ -152,46 +154,43 @@ class MBPO(ModelBasedMixin, SAC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
+        if env is not None:
+            # make the env here so that a wrong space gets our error, not SAC's assertion or a later failure
+            env = maybe_make_env(env, verbose)
+            check_model_based_spaces(env.observation_space, env.action_space, "MBPO", kind="continuous")
         replay_buffer_class, replay_buffer_kwargs = self._model_based_buffer_args(
             replay_buffer_class, replay_buffer_kwargs, n_steps, real_ratio
         )
-        try:
-            super().__init__(
-                policy,
-                env,
-                learning_rate=learning_rate,
-                buffer_size=buffer_size,
-                learning_starts=learning_starts,
-                batch_size=batch_size,
-                tau=tau,
-                gamma=gamma,
-                train_freq=train_freq,
-                gradient_steps=gradient_steps,
-                action_noise=action_noise,
-                replay_buffer_class=replay_buffer_class,
-                replay_buffer_kwargs=replay_buffer_kwargs,
-                optimize_memory_usage=optimize_memory_usage,
-                n_steps=n_steps,
-                ent_coef=ent_coef,
-                target_update_interval=target_update_interval,
-                target_entropy=target_entropy,
-                use_sde=use_sde,
-                sde_sample_freq=sde_sample_freq,
-                use_sde_at_warmup=use_sde_at_warmup,
-                stats_window_size=stats_window_size,
-                tensorboard_log=tensorboard_log,
-                policy_kwargs=policy_kwargs,
-                verbose=verbose,
-                seed=seed,
-                device=device,
-                _init_setup_model=False,
-            )
-        except AssertionError as err:
-            if "action spaces" in str(err):
-                raise ValueError(
-                    f"MBPO (over SAC) needs a Box action space: {err}. For Discrete actions use sb3_mbrl.DynaDQN."
-                ) from err
-            raise
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
         self._init_model_based(
             ensemble_size=ensemble_size,
             n_elites=n_elites,

@@ -21,8 +21,13 @@ from sb3_mbrl.common import tasks
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
-from sb3_mbrl.common.utils import resolve_termination, vec_env_task_key
-from sb3_mbrl.pets.policies import MPCPolicy, PlannerState, _row_seed, check_box_action_space, planning_autocast_dtype
+from sb3_mbrl.common.utils import (
+    check_finite_transition,
+    check_model_based_spaces,
+    resolve_termination,
+    vec_env_task_key,
+)
+from sb3_mbrl.pets.policies import MPCPolicy, PlannerState, _row_seed, planning_autocast_dtype
 
 SelfPETS = TypeVar("SelfPETS", bound="PETS")
 
@@ -148,7 +153,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         if env is not None:
             env = maybe_make_env(env, verbose)
             # before BaseAlgorithm's own assertions: clear errors for what PETS cannot plan in
-            check_box_action_space(env.action_space, "PETS")
+            check_model_based_spaces(env.observation_space, env.action_space, "PETS", kind="continuous")
         if model_train_freq == 0 or model_train_freq < -1:
             raise ValueError(
                 f"model_train_freq must be a positive number of env steps, or -1 (episode ends), got {model_train_freq}"
@@ -195,6 +200,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         self._task_key = vec_env_task_key(self.env)
         self._planner_seed: int | None = None
         self._n_model_fits = 0
+        self._model_fit_failures = 0
         self._steps_since_fit = 0
         self._last_dump_episode = 0
         if _init_setup_model:
@@ -363,6 +369,10 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         for i, done in enumerate(dones):
             if done and infos[i].get("terminal_observation") is not None:
                 next_obs[i] = infos[i]["terminal_observation"]
+        # before anything is stored or fitted on: a NaN/inf from the env is an error, not training data
+        check_finite_transition(
+            "PETS", self.num_timesteps, observation=self._last_obs, next_observation=next_obs, reward=rewards
+        )
         self.replay_buffer.add(self._last_obs, next_obs, actions, rewards, dones, infos)  # type: ignore[arg-type]
         self._last_obs = new_obs
         self._last_episode_starts = dones
@@ -370,7 +380,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     def _fit_due(self, dones: np.ndarray) -> bool:
         if self.num_timesteps < self.learning_starts or self.replay_buffer.size() * self.replay_buffer.n_envs < 2:
             return False
-        if self._n_model_fits == 0:
+        if self._n_model_fits == 0 and getattr(self, "_model_fit_failures", 0) == 0:
             return True
         if self.model_train_freq > 0:
             return self._steps_since_fit >= self.model_train_freq
@@ -413,15 +423,18 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
                 generator=self._fit_generator,
             )
         except ModelFitError as err:
-            # the model was restored to its weights before the fit: keep planning with it
+            # the model was restored to its weights before the fit: keep planning with it (random actions while no
+            # fit has succeeded yet), and retry at the next scheduled fit
+            self._model_fit_failures = getattr(self, "_model_fit_failures", 0) + 1
+            self._steps_since_fit = 0
+            self.logger.record("model/fit_failures", self._model_fit_failures)
             warnings.warn(f"PETS: model fit at step {self.num_timesteps} failed and was undone: {err}", stacklevel=2)
-            self.logger.record("model/fit_failures", 1)
-            metrics = None
+            return
         self._n_model_fits += 1
         self._steps_since_fit = 0
         self._n_updates += 1
         self.logger.record("model/n_fits", self._n_model_fits)
-        if self.verbose >= 1 and metrics is not None:
+        if self.verbose >= 1:
             print(
                 f"PETS: model fit {self._n_model_fits} at step {self.num_timesteps} on {len(data['obs'])} transitions: "
                 f"{int(metrics['epochs'])} epochs, holdout MSE {metrics['holdout_mse']:.4f}, {metrics['fit_time']:.1f}s"

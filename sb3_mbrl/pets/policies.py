@@ -29,6 +29,7 @@ from sb3_mbrl.common.planning import (
     trajectory_objective,
 )
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
+from sb3_mbrl.common.utils import check_model_based_spaces
 
 #: ``planner=`` names and their optimisers (``planner_kwargs`` go to the constructor).
 PLANNERS: dict[str, type[TrajectoryOptimizer]] = {
@@ -399,15 +400,4 @@ class MPCPolicy(BasePolicy):
 
 def check_box_action_space(action_space: spaces.Space, name: str = "PETS") -> None:
     """Raise a clear ``ValueError`` unless ``action_space`` is a bounded Box (what MPC can plan in)."""
-    if not isinstance(action_space, spaces.Box):
-        raise ValueError(
-            f"{name} plans continuous actions and needs a Box action space, got {action_space}. "
-            "For discrete actions use sb3_mbrl.DynaDQN (Dyna-style DQN on the same dynamics model)."
-        )
-    low, high = np.asarray(action_space.low), np.asarray(action_space.high)
-    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
-        raise ValueError(
-            f"{name} needs a bounded Box action space (the planners sample inside the bounds), got {action_space} with "
-            "infinite bounds. Wrap the env in a gymnasium.ActionWrapper whose action_space declares the finite range to "
-            "plan in."
-        )
+    check_model_based_spaces(None, action_space, name, kind="continuous")

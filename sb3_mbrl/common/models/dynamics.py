@@ -21,6 +21,7 @@ from torch.nn import functional as F
 from sb3_mbrl.common.models.ensemble import EnsembleMLP
 from sb3_mbrl.common.models.normalizer import Normalizer
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn, check_fn_output
+from sb3_mbrl.common.utils import check_model_based_spaces
 
 PROPAGATIONS = ("random", "fixed", "mean")
 
@@ -36,24 +37,6 @@ class ModelSample(NamedTuple):
     reward: th.Tensor  # (batch,)
     terminated: th.Tensor  # (batch,) bool
     disagreement: th.Tensor | None  # (batch,) or None
-
-
-def _check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
-    if not isinstance(observation_space, spaces.Box) or len(observation_space.shape) != 1:
-        hint = (
-            "use sb3_mbrl.DynaQ for tabular (Discrete) observations"
-            if isinstance(observation_space, spaces.Discrete)
-            else "wrap the env with gymnasium.wrappers.FlattenObservation (Dict/Tuple observations) "
-            "or use a flat feature vector instead of images"
-        )
-        raise ValueError(
-            f"The dynamics model needs a flat Box observation space, got {observation_space}: {hint}."
-        )
-    if not isinstance(action_space, (spaces.Box, spaces.Discrete)):
-        raise ValueError(
-            f"The dynamics model supports Box and Discrete action spaces, got {action_space}: "
-            "wrap the env to expose a Box or Discrete action space."
-        )
 
 
 class EnsembleDynamicsModel(nn.Module):
@@ -113,7 +96,7 @@ class EnsembleDynamicsModel(nn.Module):
         device: th.device | str = "auto",
     ) -> None:
         super().__init__()
-        _check_spaces(observation_space, action_space)
+        check_model_based_spaces(observation_space, action_space, "The dynamics model", kind="model")
         if not 1 <= n_elites <= n_members:
             raise ValueError(f"n_elites must be in [1, n_members={n_members}], got {n_elites}")
         if not learn_reward and reward_fn is None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 from typing import TYPE_CHECKING
 
@@ -14,7 +15,8 @@ if TYPE_CHECKING:
 
 
 class ModelFitError(RuntimeError):
-    """The model fit diverged (non-finite loss); the model was restored to its state before the fit."""
+    """The model fit diverged (non-finite loss); the model and its optimiser were restored to their state before the
+    fit."""
 
 
 def _check_finite(name: str, x: th.Tensor) -> None:
@@ -97,8 +99,9 @@ def fit_dynamics_model(
     if n < 2:
         raise ValueError(f"Need at least 2 transitions to fit the model, got {n}")
 
-    # Snapshot to restore everything if the fit diverges.
+    # Snapshot to restore everything (weights, normalisers, elites and the optimiser's moments) if the fit diverges.
     initial_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    initial_optimizer_state = copy.deepcopy(model.optimizer.state_dict())
     perm = th.randperm(n, generator=generator).to(device)
     n_holdout = min(int(n * holdout_ratio), max_holdout) if holdout_ratio > 0 else 0
     hold_idx, train_idx = perm[:n_holdout], perm[n_holdout:]
@@ -156,6 +159,7 @@ def fit_dynamics_model(
             total, _ = model.loss(xb, yb, tb)
             if not th.isfinite(total):
                 model.load_state_dict(initial_state)
+                model.optimizer.load_state_dict(initial_optimizer_state)
                 raise ModelFitError(
                     f"Dynamics model loss became {total.item()} at epoch {epochs}, step {steps}: the fit diverged and "
                     "the model was restored to its weights before this fit. Lower the model learning rate or check "
