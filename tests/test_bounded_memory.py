@@ -17,16 +17,27 @@ def rss_mib() -> float:
 
 
 class RSSRecorder(BaseCallback):
+    """RSS every ``every`` steps; after each rollout (so after the model callbacks), the largest imagined-pool size
+    and capacity seen."""
+
     def __init__(self, every: int):
         super().__init__()
         self.every = every
         self.samples: list[tuple[int, float]] = []
+        self.max_imagined_size = 0
+        self.capacities: set[int] = set()
 
     def _on_step(self) -> bool:
         if self.num_timesteps % self.every == 0:
             gc.collect()
             self.samples.append((self.num_timesteps, rss_mib()))
         return True
+
+    def _on_rollout_end(self) -> None:
+        buffer = self.model.replay_buffer
+        self.max_imagined_size = max(self.max_imagined_size, buffer.imagined_size)
+        if getattr(self.model, "_n_model_fits", 0) > 0:  # before, the pool holds nothing at its initial capacity
+            self.capacities.add(buffer.imagined.capacity)
 
 
 CASES = {
@@ -52,10 +63,17 @@ def test_memory_flat_once_buffers_full(name):
     model.learn(12_000, callback=recorder)
     buffer = model.replay_buffer
     assert buffer.full and buffer.real_size() == 1000
-    capacity = buffer.imagined.capacity
-    assert buffer.imagined_size <= capacity <= 10 * 200 * 2
+    # the model buffer: MBPO's pool size rollouts_per_step * epoch_length * k * model_retain_epochs (k = 2 for MBPO,
+    # 1 for DynaDQN's default schedule), never exceeded at any rollout end, and filled
+    k = int(model.rollout_schedule[3])
+    configured = kwargs["rollouts_per_step"] * kwargs["epoch_length"] * k * model.model_retain_epochs
+    assert recorder.capacities == {configured}
+    assert recorder.max_imagined_size <= configured
+    if name == "MBPO":  # Pendulum never terminates: every imagined rollout has k steps, and the pool fills up
+        assert buffer.imagined_size == configured
     # after warm-up (buffers full, allocator settled) RSS must not trend upwards
     steady = np.array([rss for step, rss in recorder.samples if step >= 4000])
     growth = steady[-1] - steady[0]
-    print(f"{name}: RSS {steady[0]:.1f} -> {steady[-1]:.1f} MiB between 4k and 12k steps ({growth:+.1f} MiB)")
+    print(f"{name}: RSS {steady[0]:.1f} -> {steady[-1]:.1f} MiB between 4k and 12k steps ({growth:+.1f} MiB); "
+          f"imagined pool max {recorder.max_imagined_size} of {configured}; samples {recorder.samples}")
     assert growth < 20.0, recorder.samples
