@@ -6,7 +6,7 @@ and log-variance). Measures, in one run on one torch thread:
 
 - model train steps/s: one Adam step on the Gaussian NLL with a batch of 256 per member;
 - rollout rows/s: one imagined step (``sample``, random elite per row) for 100k rows;
-- the same rollout under ``torch.autocast("cpu", dtype=torch.bfloat16)`` (ours only; off by default in the library);
+- ours again with ``autocast_dtype=torch.bfloat16`` (the ensemble's layers under ``torch.autocast``; off by default);
 - achieved GFLOP/s against a bare batched fp32 matmul of the same shapes (``torch.bmm``, 7 x 256 x 200 x 200 for
   training, 5 x 20k x 200 x 200 for rollouts).
 
@@ -78,11 +78,11 @@ def timed(fn, repeats: int, inner: int) -> list[tuple[float, float]]:
     return out
 
 
-def ours(repeats: int) -> dict:
+def ours(repeats: int, autocast_dtype: th.dtype | None = None) -> dict:
     box_o = spaces.Box(-np.inf, np.inf, (OBS,), np.float32)
     box_a = spaces.Box(-1, 1, (ACT,), np.float32)
     model = EnsembleDynamicsModel(box_o, box_a, n_members=MEMBERS, n_elites=ELITES, hidden_sizes=(HIDDEN,) * LAYERS,
-                                  device="cpu")
+                                  device="cpu", autocast_dtype=autocast_dtype)
     x = th.randn(MEMBERS, BATCH, OBS + ACT)
     y = th.randn(MEMBERS, BATCH, OBS + 1)
 
@@ -98,14 +98,9 @@ def ours(repeats: int) -> dict:
     def rollout():
         model.sample(obs, act, propagation="random")
 
-    def rollout_bf16():
-        with th.autocast("cpu", dtype=th.bfloat16):
-            model.sample(obs, act, propagation="random")
-
-    train, roll, roll_bf16 = timed(train_step, repeats, 20), timed(rollout, repeats, 1), timed(rollout_bf16, repeats, 1)
+    train, roll = timed(train_step, repeats, 20), timed(rollout, repeats, 1)
     return {"train_step_s": [c for c, _ in train], "rollout_s": [c for c, _ in roll],
-            "train_step_wall_s": [w for _, w in train], "rollout_wall_s": [w for _, w in roll],
-            "rollout_bf16_s": [c for c, _ in roll_bf16], "rollout_bf16_wall_s": [w for _, w in roll_bf16]}
+            "train_step_wall_s": [w for _, w in train], "rollout_wall_s": [w for _, w in roll]}
 
 
 class PerMemberLoop(nn.Module):
@@ -179,8 +174,6 @@ def summarise(raw: dict) -> dict:
         "rollout_gflops": rollout_flops() / roll / 1e9,
         "raw": raw,
     }
-    if "rollout_bf16_s" in raw:
-        out["rollout_bf16_rows_per_s"] = ROWS / statistics.median(raw["rollout_bf16_s"])
     return out
 
 
@@ -212,15 +205,13 @@ def plot(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = [n for n in ("ours", "per_member_loop", "mbrl_lib") if results.get(n)]
-    colors = {"ours": "tab:blue", "ours bf16": "tab:cyan", "per_member_loop": "tab:gray", "mbrl_lib": "tab:orange"}
+    names = [n for n in ("ours", "ours_bf16", "per_member_loop", "mbrl_lib") if results.get(n)]
+    colors = {"ours": "tab:blue", "ours_bf16": "tab:cyan", "per_member_loop": "tab:gray", "mbrl_lib": "tab:orange"}
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, key, title in zip(axes, ("train_steps_per_s", "rollout_rows_per_s"),
                               ("model train steps/CPU-s (batch 256/member)", "rollout rows/CPU-s (100k rows)"),
                               strict=True):
         bars = [(n, results[n][key]) for n in names]
-        if key == "rollout_rows_per_s" and "rollout_bf16_rows_per_s" in results["ours"]:
-            bars.insert(1, ("ours bf16", results["ours"]["rollout_bf16_rows_per_s"]))
         ax.bar([n for n, _ in bars], [v for _, v in bars], color=[colors[n] for n, _ in bars])
         for i, (_, v) in enumerate(bars):
             ax.text(i, v, f"{v:,.0f}", ha="center", va="bottom")
@@ -239,12 +230,13 @@ def main() -> None:
     th.manual_seed(0)
     results = {
         "ours": summarise(ours(args.repeats)),
+        "ours_bf16": summarise(ours(args.repeats, th.bfloat16)),
         "per_member_loop": summarise(per_member(args.repeats)),
         "bare_bmm": bare_bmm(args.repeats),
     }
     results["mbrl_lib"] = peer(args.repeats)
     bound = results["bare_bmm"]
-    for name in ("ours", "per_member_loop", "mbrl_lib"):
+    for name in ("ours", "ours_bf16", "per_member_loop", "mbrl_lib"):
         if results.get(name):
             results[name]["train_fraction_of_bmm"] = results[name]["train_gflops"] / bound["train_shape_gflops"]
             results[name]["rollout_fraction_of_bmm"] = results[name]["rollout_gflops"] / bound["rollout_shape_gflops"]
@@ -253,8 +245,11 @@ def main() -> None:
         if results.get(other):
             ratios[f"train_vs_{other}"] = results["ours"]["train_steps_per_s"] / results[other]["train_steps_per_s"]
             ratios[f"rollout_vs_{other}"] = results["ours"]["rollout_rows_per_s"] / results[other]["rollout_rows_per_s"]
-            ratios[f"rollout_bf16_vs_{other}"] = (
-                results["ours"]["rollout_bf16_rows_per_s"] / results[other]["rollout_rows_per_s"]
+            ratios[f"bf16_train_vs_{other}"] = (
+                results["ours_bf16"]["train_steps_per_s"] / results[other]["train_steps_per_s"]
+            )
+            ratios[f"bf16_rollout_vs_{other}"] = (
+                results["ours_bf16"]["rollout_rows_per_s"] / results[other]["rollout_rows_per_s"]
             )
     report = {
         "benchmark": "model_throughput",

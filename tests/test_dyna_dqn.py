@@ -265,7 +265,10 @@ LEARN = dict(
     learning_starts=500,
     train_freq=100,
     gradient_steps=100,
-    target_update_interval=100,
+    # a slow target network and batches of 128: the best evaluation reached >= 150 within 7,500 steps for seeds 0-3
+    # (with a target update every 100 steps and batches of 64, two of those four seeds stayed below 150 by 9,000)
+    target_update_interval=500,
+    batch_size=128,
     exploration_fraction=0.3,
     policy_kwargs=dict(net_arch=[64, 64]),
     ensemble_size=3,

@@ -49,10 +49,11 @@ def small_model(env, **kwargs):
     return EnsembleDynamicsModel(env.observation_space, env.action_space, **kwargs)
 
 
-def test_pendulum_holdout_r2(pendulum):
+@pytest.mark.parametrize("autocast_dtype", [None, th.bfloat16], ids=["fp32", "bf16"])
+def test_pendulum_holdout_r2(pendulum, autocast_dtype):
     env, d = pendulum
     th.manual_seed(0)
-    model = small_model(env)
+    model = small_model(env, autocast_dtype=autocast_dtype)
     model.fit(d["obs"][:4000], d["act"][:4000], d["next"][:4000], d["rew"][:4000], max_epochs=60,
               generator=th.Generator().manual_seed(0))
     metrics = model.evaluate(d["obs"][4000:], d["act"][4000:], d["next"][4000:], d["rew"][4000:])

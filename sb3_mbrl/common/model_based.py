@@ -29,6 +29,7 @@ from sb3_mbrl.common.utils import (
     check_finite_transition,
     resolve_termination,
     vec_env_task_key,
+    with_fused_adam,
 )
 
 
@@ -124,6 +125,8 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         self._task_key = vec_env_task_key(self.env)  # saved, so load() without an env still finds the task
 
     def _setup_model(self) -> None:
+        # fused Adam for the agent's networks where available: the same steps, less time per update
+        self.policy_kwargs = with_fused_adam(self.policy_kwargs, self.device)
         super()._setup_model()  # type: ignore[misc]
         fn, learn_termination, source = resolve_termination(
             self.env, self._task_key, self.termination_fn, self.learn_termination

@@ -49,12 +49,10 @@ def make_adam(params: Any, learning_rate: float, device: th.device) -> th.optim.
     :param learning_rate: learning rate
     :param device: the parameters' device
     """
-    params = list(params)
-    if device.type in ("cpu", "cuda"):
-        try:
-            return th.optim.Adam(params, lr=learning_rate, fused=True)
-        except (RuntimeError, TypeError, ValueError):
-            pass
+    from sb3_mbrl.common.utils import fused_adam_supported
+
+    if fused_adam_supported(device):
+        return th.optim.Adam(params, lr=learning_rate, fused=True)
     return th.optim.Adam(params, lr=learning_rate)
 
 
@@ -90,6 +88,11 @@ class EnsembleDynamicsModel(nn.Module):
     :param logvar_bound_coef: coefficient of the bound regulariser ``sum(max_logvar) - sum(min_logvar)``
     :param learning_rate: Adam learning rate of the model's optimiser (``self.optimizer``)
     :param device: torch device (``"auto"`` picks CUDA when available)
+    :param autocast_dtype: None (float32, default) or ``torch.bfloat16`` / ``torch.float16``: run the ensemble's
+        layers under ``torch.autocast`` in training and prediction (parameters, optimiser state, normalisers and
+        outputs stay float32). On CPUs with bf16 matrix units (AMX) this about halves a train step and rollouts
+        (``benchmarks/model_throughput.py``); the Pendulum fit test checks the accuracy it keeps. A plain attribute:
+        it can be changed at any time and is not saved with the parameters.
     """
 
     def __init__(
@@ -113,8 +116,12 @@ class EnsembleDynamicsModel(nn.Module):
         logvar_bound_coef: float = 0.01,
         learning_rate: float = 1e-3,
         device: th.device | str = "auto",
+        autocast_dtype: th.dtype | None = None,
     ) -> None:
         super().__init__()
+        if autocast_dtype not in (None, th.float32, th.bfloat16, th.float16):
+            raise ValueError(f"autocast_dtype must be None, torch.bfloat16 or torch.float16, got {autocast_dtype}")
+        self.autocast_dtype = None if autocast_dtype == th.float32 else autocast_dtype
         check_model_based_spaces(observation_space, action_space, "The dynamics model", kind="model")
         if not 1 <= n_elites <= n_members:
             raise ValueError(f"n_elites must be in [1, n_members={n_members}], got {n_elites}")
@@ -256,7 +263,12 @@ class EnsembleDynamicsModel(nn.Module):
         :param members: members to evaluate (default: all)
         :return: mean ``(n, batch, target_dim)`` and log-variance (None if deterministic)
         """
-        out = self.net(x_norm, members)
+        if self.autocast_dtype is not None:
+            with th.autocast(self.device.type, dtype=self.autocast_dtype):
+                out = self.net(x_norm, members)
+            out = out.float()
+        else:
+            out = self.net(x_norm, members)
         t = self.target_dim
         mean = out[..., :t]
         logvar = None
