@@ -81,7 +81,8 @@ class DynaDQN(ModelBasedMixin, DQN):
         the reported success rate, mean episode length, and mean reward over
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments to be passed to the policy on creation (default:
-        ``dict(net_arch=[256, 256])``, the rl-zoo's CartPole-v1 network)
+        ``dict(net_arch=[256, 256])``, the rl-zoo's CartPole-v1 network); fused Adam is added as for MBPO
+        (:func:`~sb3_mbrl.common.utils.with_fused_adam`)
     :param ensemble_size: number of members of the dynamics-model ensemble
     :param n_elites: members used for imagination, chosen by holdout error at each fit
     :param model_hidden_sizes: hidden layer sizes of each ensemble member

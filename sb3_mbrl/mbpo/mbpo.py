@@ -64,7 +64,9 @@ class MBPO(ModelBasedMixin, SAC):
     :param use_sde_at_warmup: Whether to use gSDE instead of uniform sampling during the warm up phase
     :param stats_window_size: Window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
-    :param policy_kwargs: additional arguments passed to the policy on creation
+    :param policy_kwargs: additional arguments passed to the policy on creation; unless they choose an optimiser or
+        an Adam implementation, ``optimizer_kwargs={"fused": True}`` is added where the device supports it (the
+        same steps, less time per update: :func:`~sb3_mbrl.common.utils.with_fused_adam`)
     :param ensemble_size: number of members of the dynamics-model ensemble
     :param n_elites: members used for imagination, chosen by holdout error at each fit
     :param model_hidden_sizes: hidden layer sizes of each ensemble member
