@@ -21,7 +21,7 @@ from torch.nn import functional as F
 from sb3_mbrl.common.models.ensemble import EnsembleMLP
 from sb3_mbrl.common.models.normalizer import Normalizer
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn, check_fn_output
-from sb3_mbrl.common.utils import check_model_based_spaces
+from sb3_mbrl.common.utils import check_model_based_spaces, fused_adam_supported
 
 PROPAGATIONS = ("random", "fixed", "mean")
 
@@ -42,15 +42,13 @@ class ModelSample(NamedTuple):
 def make_adam(params: Any, learning_rate: float, device: th.device) -> th.optim.Adam:
     """
     Adam with torch's fused kernel where the device supports it (CPU and CUDA in torch >= 2.4: one kernel for all
-    parameters; measured ~10-15 % faster per model train step at 7 x 4x200 on one CPU thread), else the default.
-    The state dict is the same either way.
+    parameters), else the default. The state dict is the same either way. At 7 x 4x200 on one CPU thread the gain
+    per model train step was within noise in a quiet run (``benchmarks/model_throughput.py``).
 
     :param params: parameters or parameter groups (dicts with their own ``weight_decay``)
     :param learning_rate: learning rate
     :param device: the parameters' device
     """
-    from sb3_mbrl.common.utils import fused_adam_supported
-
     if fused_adam_supported(device):
         return th.optim.Adam(params, lr=learning_rate, fused=True)
     return th.optim.Adam(params, lr=learning_rate)
