@@ -77,17 +77,19 @@ def run_one(env_id: str, algo: str, seed: int, steps: int, eval_every: int, out:
         model = SAC("MlpPolicy", env_id, seed=seed, **kwargs)
     eval_env = gym.make(env_id)
     eval_env.reset(seed=10_000 + seed)
-    curve, wall = [], []
-    start = time.perf_counter()
+    curve, wall, cpu = [], [], []
+    start, cpu_start = time.perf_counter(), time.process_time()
     while model.num_timesteps < steps:
         model.learn(eval_every, reset_num_timesteps=model.num_timesteps == 0)
         mean, std = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True, warn=False)
         curve.append([model.num_timesteps, float(mean), float(std)])
         wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - cpu_start)
         print(f"{algo} seed {seed} step {model.num_timesteps}: {mean:.1f} ({wall[-1]:.0f} s)", flush=True)
         out.write_text(json.dumps({
             "env": env_id, "algo": algo, "seed": seed, "kwargs": {k: str(v) for k, v in kwargs.items()},
-            "curve": curve, "wall_s": wall, "s_per_env_step": wall[-1] / model.num_timesteps,
+            "curve": curve, "wall_s": wall, "cpu_s": cpu, "s_per_env_step": wall[-1] / model.num_timesteps,
+            "cpu_s_per_env_step": cpu[-1] / model.num_timesteps,
             "machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
         }, indent=1))
 

@@ -57,7 +57,7 @@ def inverted_pendulum_planning_reward(obs, action, next_obs):
 TASKS: dict[str, dict] = {
     # 50 random steps are ~8 episodes of ~6 steps: for this task the budget counts the planned episodes only
     "inverted_pendulum": dict(
-        env_id="InvertedPendulum-v5", budget=5, threshold=950.0, eval_at=[5], count_random=False,
+        env_id="InvertedPendulum-v5", budget=5, threshold=950.0, eval_at=[4, 5], count_random=False,
         kwargs=dict(
             ensemble_size=5, n_elites=5, model_hidden_sizes=(64, 64), model_batch_size=32, model_max_epochs=300,
             model_patience=300, planner="cem", planner_kwargs=dict(population_size=100, iterations=3), horizon=20,

@@ -315,3 +315,46 @@ def test_chunked_sampling_matches_single_batch(fitted):
             assert th.allclose(chunked.disagreement, ref.disagreement, atol=1e-5), p
     finally:
         model.sample_chunk_rows = 4096
+
+
+def angle_as_sin_cos(obs):
+    return th.cat([th.sin(obs[:, :1]), th.cos(obs[:, :1]), obs[:, 1:]], dim=-1)
+
+
+def test_obs_preprocess_generalises_across_revolutions():
+    # A pendulum whose angle is not wrapped: trained on theta in [-pi, pi], asked about theta + 2 pi. The dynamics are
+    # periodic in theta; the network only sees that through the sine/cosine preprocessing.
+    space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    rng = np.random.default_rng(0)
+
+    def data(n, offset):
+        theta = rng.uniform(-np.pi, np.pi, n) + offset
+        omega = rng.uniform(-2, 2, n)
+        act = rng.uniform(-1, 1, (n, 1))
+        d_omega = 0.05 * (-9.8 * np.sin(theta) + act[:, 0])
+        obs = np.stack([theta, omega], 1)
+        nxt = np.stack([theta + 0.05 * (omega + d_omega), omega + d_omega], 1)
+        return obs.astype(np.float32), act.astype(np.float32), nxt.astype(np.float32)
+
+    train, test = data(3000, 0.0), data(1000, 2 * np.pi)
+    errors = {}
+    for name, fn in (("raw", None), ("sin_cos", angle_as_sin_cos)):
+        th.manual_seed(0)
+        model = EnsembleDynamicsModel(space, BOX1, n_members=3, n_elites=3, hidden_sizes=(64, 64),
+                                      learn_reward=False, reward_fn=zero_reward, obs_preprocess=fn)
+        assert model.in_dim == (3 if fn is None else 4)
+        model.fit(*train, max_epochs=40, generator=th.Generator().manual_seed(0))
+        pred = model.sample(test[0], test[1], propagation="mean").next_obs.numpy()
+        errors[name] = float(np.mean((pred[:, 1] - test[2][:, 1]) ** 2))
+    # the preprocessed model predicts the velocity change a revolution away; the raw one extrapolates
+    assert errors["sin_cos"] < 0.1 * errors["raw"], errors
+    assert errors["sin_cos"] < 1e-3, errors
+
+
+def test_obs_preprocess_bad_input():
+    space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
+    with pytest.raises(ValueError, match=r"\(batch, d\) tensor"):
+        EnsembleDynamicsModel(space, BOX1, learn_reward=False, reward_fn=zero_reward,
+                              obs_preprocess=lambda obs: obs.sum(dim=-1))
+    with pytest.raises(ValueError, match="termination_fn"):
+        EnsembleDynamicsModel(space, BOX1, learn_termination=True, obs_preprocess=angle_as_sin_cos)

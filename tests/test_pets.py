@@ -369,3 +369,23 @@ def test_nan_model_is_caught():
         model.predict(np.zeros(3, np.float32))
     with pytest.raises(ModelPredictionError, match="NaN"):
         model.learn(10, reset_num_timesteps=False)
+
+
+def test_swingup_model_inputs_are_preprocessed(tmp_path):
+    env_id = "sb3_mbrl/CartPoleSwingUp-v0"
+    model = tiny(env=env_id)
+    dyn = model.dynamics_model
+    assert dyn.obs_preprocess is tasks.cartpole_swingup_obs_preprocess
+    assert dyn.in_dim == 5 + 1  # (sin, cos, x, x_dot, theta_dot) + action
+    model.learn(60)
+    model.save(tmp_path / "pets")
+    with pytest.raises(ValueError, match=r"gymnasium.make\(.sb3_mbrl/CartPoleSwingUp-v0.\)"):
+        PETS.load(tmp_path / "pets", env=env_id)
+    loaded = PETS.load(tmp_path / "pets", env=gym.make(env_id))
+    assert loaded.dynamics_model.obs_preprocess is tasks.cartpole_swingup_obs_preprocess
+    obs = np.array([0.1, 3.0, 0.0, 0.5], np.float32)
+    assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    # None: raw observations; other strings are rejected
+    assert tiny(env=env_id, model_obs_preprocess=None).dynamics_model.in_dim == 4 + 1
+    with pytest.raises(ValueError, match="model_obs_preprocess"):
+        tiny(env=env_id, model_obs_preprocess="sincos")

@@ -15,6 +15,13 @@ class ClearLoadErrorsMixin:
 
     @classmethod
     def load(cls, path: Any, *args: Any, **kwargs: Any) -> Any:
+        env = kwargs.get("env", args[0] if args else None)
+        if isinstance(env, str):
+            # SB3's load() wraps env= as a Gymnasium env; an id string would otherwise surface as a corrupt file
+            raise ValueError(
+                f"{cls.__name__}.load(env=...) takes an environment instance, not its id: pass "
+                f"env=gymnasium.make({env!r}) (or a VecEnv)"
+            )
         try:
             return super().load(path, *args, **kwargs)  # type: ignore[misc]
         except FileNotFoundError:

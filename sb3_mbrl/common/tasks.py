@@ -23,9 +23,11 @@ import torch as th
 
 RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
 TerminationFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
+ObsPreprocessFn = Callable[[th.Tensor], th.Tensor]
 
 _TERMINATION_FNS: dict[str, TerminationFn] = {}
 _REWARD_FNS: dict[str, RewardFn] = {}
+_OBS_PREPROCESS_FNS: dict[str, ObsPreprocessFn] = {}
 
 
 def task_key(env_or_id: gym.Env | str | None) -> str | None:
@@ -58,6 +60,21 @@ def register_termination_fn(key: str, fn: TerminationFn) -> None:
 def register_reward_fn(key: str, fn: RewardFn) -> None:
     """Register (or replace) the known reward function of a task (key without version)."""
     _REWARD_FNS[key] = fn
+
+
+def register_obs_preprocess(key: str, fn: ObsPreprocessFn) -> None:
+    """Register (or replace) the known model-input preprocessing of a task (key without version)."""
+    _OBS_PREPROCESS_FNS[key] = fn
+
+
+def get_obs_preprocess(env_or_id: gym.Env | str | None) -> ObsPreprocessFn | None:
+    """
+    The known model-input preprocessing of a task (PETS's ``obs_preproc``), or None (the raw observation is used).
+
+    Registered for tasks whose observation holds an unwrapped angle that the model reads better as sine and cosine.
+    """
+    key = task_key(env_or_id)
+    return _OBS_PREPROCESS_FNS.get(key) if key is not None else None
 
 
 def get_termination_fn(env_or_id: gym.Env | str | None) -> TerminationFn | None:
@@ -250,10 +267,12 @@ __all__ = [
     "RewardFn",
     "TerminationFn",
     "check_fn_output",
+    "get_obs_preprocess",
     "get_reward_fn",
     "get_termination_fn",
     "known_reward_tasks",
     "known_termination_tasks",
+    "register_obs_preprocess",
     "register_reward_fn",
     "register_termination_fn",
     "task_key",
@@ -308,5 +327,16 @@ def cartpole_swingup_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tens
 
 register_termination_fn("sb3_mbrl/CartPoleContinuous", cartpole_continuous_termination)
 register_reward_fn("sb3_mbrl/CartPoleContinuous", cartpole_continuous_reward)
+def cartpole_swingup_obs_preprocess(obs: th.Tensor) -> th.Tensor:
+    """
+    sb3_mbrl/CartPoleSwingUp-v0 model inputs, as PETS's cart-pole ``obs_preproc``: ``(sin theta, cos theta, x,
+    x_dot, theta_dot)`` in place of ``(x, theta, x_dot, theta_dot)``; theta is not wrapped, and the dynamics are
+    periodic in it.
+    """
+    theta = obs[..., 1:2]
+    return th.cat([th.sin(theta), th.cos(theta), obs[..., :1], obs[..., 2:]], dim=-1)
+
+
 register_termination_fn("sb3_mbrl/CartPoleSwingUp", no_termination)
+register_obs_preprocess("sb3_mbrl/CartPoleSwingUp", cartpole_swingup_obs_preprocess)
 register_reward_fn("sb3_mbrl/CartPoleSwingUp", cartpole_swingup_reward)

@@ -20,7 +20,7 @@ from stable_baselines3.common.utils import safe_mean
 from sb3_mbrl.common import tasks
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
-from sb3_mbrl.common.tasks import RewardFn, TerminationFn
+from sb3_mbrl.common.tasks import ObsPreprocessFn, RewardFn, TerminationFn
 from sb3_mbrl.common.utils import (
     check_finite_transition,
     check_model_based_spaces,
@@ -100,6 +100,9 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     :param planning_dtype: None (float32) or ``"bfloat16"`` (``"float16"``): run the model's matmuls under
         ``torch.autocast`` while planning. Off by default (see ``benchmarks/results/pets_planning_time.json`` for
         speed and returns)
+    :param model_obs_preprocess: map of observations to the model's inputs, PETS's ``obs_preproc`` (e.g. an
+        unwrapped angle as its sine and cosine); ``"auto"``: the task's known one
+        (:func:`sb3_mbrl.common.tasks.get_obs_preprocess`: the cart-pole swing-up), None: raw observations
     :param stats_window_size: window size for the rollout logging (episodes)
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments of the policy (:class:`MPCPolicy`)
@@ -142,6 +145,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         learn_reward: bool | None = None,
         learn_termination: bool | None = None,
         planning_dtype: str | None = None,
+        model_obs_preprocess: ObsPreprocessFn | str | None = "auto",
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -197,6 +201,11 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         self.learn_reward = learn_reward
         self.learn_termination = learn_termination
         self.planning_dtype = planning_dtype
+        if isinstance(model_obs_preprocess, str) and model_obs_preprocess != "auto":
+            raise ValueError(
+                f"model_obs_preprocess must be 'auto', None or a function obs -> model input, got {model_obs_preprocess!r}"
+            )
+        self.model_obs_preprocess = model_obs_preprocess
         self._task_key = vec_env_task_key(self.env)
         self._planner_seed: int | None = None
         self._n_model_fits = 0
@@ -232,8 +241,13 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         term_fn, learn_termination, self.termination_source = resolve_termination(
             self.env, self._task_key, self.termination_fn, self.learn_termination
         )
+        obs_preprocess = self.model_obs_preprocess
+        if isinstance(obs_preprocess, str):  # "auto": the task's known preprocessing, if any
+            obs_preprocess = tasks.get_obs_preprocess(self._task_key)
         if self.verbose >= 1:
             print(f"PETS: planned rewards come from {self.reward_source}, terminations from {self.termination_source}")
+            if obs_preprocess is not None:
+                print(f"PETS: model inputs preprocessed by {getattr(obs_preprocess, '__name__', obs_preprocess)}")
 
         policy_kwargs = dict(
             ensemble_size=self.ensemble_size,
@@ -254,6 +268,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
             planning_dtype=self.planning_dtype,
             planner_seed=self._planner_seed,
             device=self.device,
+            obs_preprocess=obs_preprocess,
         )
         policy_kwargs.update(self.policy_kwargs)
         self.policy = self.policy_class(self.observation_space, self.action_space, **policy_kwargs)

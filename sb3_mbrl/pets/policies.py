@@ -28,7 +28,7 @@ from sb3_mbrl.common.planning import (
     shift_plan,
     trajectory_objective,
 )
-from sb3_mbrl.common.tasks import RewardFn, TerminationFn
+from sb3_mbrl.common.tasks import ObsPreprocessFn, RewardFn, TerminationFn
 from sb3_mbrl.common.utils import check_model_based_spaces
 
 #: ``planner=`` names and their optimisers (``planner_kwargs`` go to the constructor).
@@ -176,6 +176,7 @@ class MPCPolicy(BasePolicy):
         ``torch.autocast`` while planning (states and returns stay float32)
     :param planner_seed: seed of the planners' random generators (one generator per env and per memory)
     :param device: torch device of the model and of the planning
+    :param obs_preprocess: map of observations to model inputs (see :class:`EnsembleDynamicsModel`), or None
     """
 
     dynamics_model: EnsembleDynamicsModel
@@ -203,6 +204,7 @@ class MPCPolicy(BasePolicy):
         planning_dtype: str | None = None,
         planner_seed: int = 0,
         device: th.device | str = "auto",
+        obs_preprocess: ObsPreprocessFn | None = None,
     ):
         super().__init__(observation_space, action_space, squash_output=False)
         check_box_action_space(action_space, "MPCPolicy")
@@ -249,6 +251,7 @@ class MPCPolicy(BasePolicy):
         self.planning_dtype = planning_dtype
         self.planner_seed = int(planner_seed)
         self._device = get_device(device)
+        self.obs_preprocess = obs_preprocess
 
         self.dynamics_model = EnsembleDynamicsModel(
             observation_space,
@@ -265,6 +268,7 @@ class MPCPolicy(BasePolicy):
             weight_decays=model_weight_decays,
             learning_rate=model_learning_rate,
             device=self._device,
+            obs_preprocess=obs_preprocess,
         )
         self.action_low = th.as_tensor(action_space.low, dtype=th.float32, device=self._device).reshape(-1)
         self.action_high = th.as_tensor(action_space.high, dtype=th.float32, device=self._device).reshape(-1)
@@ -301,6 +305,7 @@ class MPCPolicy(BasePolicy):
             planning_dtype=self.planning_dtype,
             planner_seed=self.planner_seed,
             device=self._device,
+            obs_preprocess=self.obs_preprocess,
         )
         return data
 

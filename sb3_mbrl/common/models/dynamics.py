@@ -8,7 +8,7 @@ statistics fitted from data and stored as buffers.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -91,6 +91,11 @@ class EnsembleDynamicsModel(nn.Module):
         outputs stay float32). On CPUs with bf16 matrix units (AMX) this about halves a train step and rollouts
         (``benchmarks/model_throughput.py``); the Pendulum fit test checks the accuracy it keeps. A plain attribute:
         it can be changed at any time and is not saved with the parameters.
+    :param obs_preprocess: optional map ``(batch, obs_dim) -> (batch, d)`` applied to observations before they enter
+        the networks (PETS's ``obs_preproc``), e.g. an unwrapped angle replaced by its sine and cosine
+        (:func:`sb3_mbrl.common.tasks.cartpole_swingup_obs_preprocess`). The model still predicts
+        ``next_obs - obs`` in the env's own coordinates; only the network inputs change. A module-level function
+        (it is pickled with the algorithm).
     """
 
     def __init__(
@@ -115,6 +120,7 @@ class EnsembleDynamicsModel(nn.Module):
         learning_rate: float = 1e-3,
         device: th.device | str = "auto",
         autocast_dtype: th.dtype | None = None,
+        obs_preprocess: Callable[[th.Tensor], th.Tensor] | None = None,
     ) -> None:
         super().__init__()
         if autocast_dtype not in (None, th.float32, th.bfloat16, th.float16):
@@ -143,7 +149,22 @@ class EnsembleDynamicsModel(nn.Module):
         self.termination_pos_weight = float(termination_pos_weight)
         self.learning_rate = learning_rate
 
-        self.in_dim = self.obs_dim + self.act_dim
+        self.obs_preprocess = obs_preprocess
+        self.input_obs_dim = self.obs_dim
+        if obs_preprocess is not None:
+            if learn_termination:
+                raise ValueError(
+                    "obs_preprocess cannot be combined with learn_termination=True (the termination classifier reads "
+                    "raw observations); pass a termination_fn instead"
+                )
+            probe = obs_preprocess(th.zeros(2, self.obs_dim))
+            if not isinstance(probe, th.Tensor) or probe.dim() != 2 or probe.shape[0] != 2:
+                raise ValueError(
+                    "obs_preprocess must map a (batch, obs_dim) tensor to a (batch, d) tensor; on a (2, "
+                    f"{self.obs_dim}) input it returned {getattr(probe, 'shape', type(probe).__name__)}"
+                )
+            self.input_obs_dim = int(probe.shape[1])
+        self.in_dim = self.input_obs_dim + self.act_dim
         self.target_dim = self.obs_dim + int(learn_reward)
         out_dim = self.target_dim * (2 if probabilistic else 1)
         self.net = EnsembleMLP(n_members, self.in_dim, out_dim, hidden_sizes, activation, weight_decays)
@@ -215,6 +236,12 @@ class EnsembleDynamicsModel(nn.Module):
         obs, action = self.encode_obs(obs), self.encode_action(action)
         if obs.shape[0] != action.shape[0]:
             raise ValueError(f"obs and actions have different batch sizes: {obs.shape[0]} vs {action.shape[0]}")
+        return self._cat_inputs(obs, action)
+
+    def _cat_inputs(self, obs: th.Tensor, action: th.Tensor) -> th.Tensor:
+        """Network inputs (before normalisation): preprocessed observations and encoded actions."""
+        if self.obs_preprocess is not None:
+            obs = self.obs_preprocess(obs)
         return th.cat([obs, action], dim=-1)
 
     def make_targets(
@@ -406,7 +433,7 @@ class EnsembleDynamicsModel(nn.Module):
         generator: th.Generator | None,
         return_disagreement: bool,
     ) -> ModelSample:
-        x_norm = self.input_normalizer.normalize(th.cat([obs_t, act_t], dim=-1))
+        x_norm = self.input_normalizer.normalize(self._cat_inputs(obs_t, act_t))
         disagreement = None
         if propagation == "mean" or return_disagreement:
             mean_all, logvar_all = self(x_norm, self.elite_idx)  # (n_elites, batch, ...)
