@@ -10,6 +10,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_mbrl import DynaDQN
+from sb3_mbrl.common import tasks
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.models import EnsembleDynamicsModel
 
@@ -76,14 +77,41 @@ def test_docstring_lists_every_hyperparameter_in_order():
     assert all(p.default is not inspect.Parameter.empty for p in hyperparameters)
 
 
-def test_cartpole_uses_learned_termination_and_one_hot_actions():
+def test_cartpole_termination_sources_and_one_hot_actions():
     agent = tiny()
     assert isinstance(agent.dynamics_model, EnsembleDynamicsModel)
+    # CartPole's termination is in the registry: known by default, the learned head on request
+    assert not agent.dynamics_model.learn_termination and agent.learn_termination is False
+    assert agent.termination_source == "the known termination function of CartPole"
+    agent = tiny(learn_termination=True)
     assert agent.dynamics_model.learn_termination and agent.learn_termination is True
     assert agent.termination_source == "the learned termination head"
     assert agent.dynamics_model.discrete_actions and agent.dynamics_model.act_dim == 2
     assert agent.dynamics_model.in_dim == 4 + 2  # obs + one-hot action
     assert agent.dynamics_model.learn_reward
+
+
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "Acrobot-v1", "MountainCar-v0"])
+def test_known_classic_terminations_match_the_envs(env_id):
+    fn = tasks.get_termination_fn(env_id)
+    env = gym.make(env_id, max_episode_steps=100_000)
+    env.action_space.seed(0)
+    obs, _ = env.reset(seed=0)
+    rows, flags = [], []
+    for _ in range(20_000):
+        if env_id == "MountainCar-v0":  # push along the velocity: reaches the goal
+            action = 2 if obs[1] >= 0 else 0
+        else:
+            action = env.action_space.sample()
+        next_obs, _, terminated, _, _ = env.step(action)
+        rows.append((obs, next_obs))
+        flags.append(terminated)
+        obs = env.reset()[0] if terminated else next_obs
+    obs_t = th.as_tensor(np.array([r[0] for r in rows]))
+    next_t = th.as_tensor(np.array([r[1] for r in rows]))
+    predicted = fn(obs_t, th.zeros(len(rows), 1), next_t).numpy()
+    assert sum(flags) >= 5  # terminal rows are present
+    assert np.array_equal(predicted, np.array(flags))
 
 
 def test_user_termination_fn_replaces_learned_head():
@@ -172,7 +200,7 @@ def _optimizer_state_equal(a, b):
 
 @pytest.mark.parametrize("reset_num_timesteps", [False, True])
 def test_save_load_continue(tmp_path, reset_num_timesteps):
-    agent = tiny()
+    agent = tiny(learn_termination=True)  # the learned head is saved and loaded too
     agent.learn(500)
     assert agent._n_model_fits >= 3
     path = tmp_path / "dyna_dqn.zip"

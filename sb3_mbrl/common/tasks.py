@@ -247,6 +247,26 @@ def half_cheetah_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) 
     return next_obs[..., 8] - 0.1 * (action**2).sum(dim=-1)
 
 
+def cartpole_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    """CartPole-v1 (obs: x, x_dot, theta, theta_dot): |x| > 2.4 or |theta| > 12 degrees."""
+    x, theta = next_obs[..., 0], next_obs[..., 2]
+    return (x.abs() > 2.4) | (theta.abs() > 12 * 2 * math.pi / 360)
+
+
+def acrobot_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    """
+    Acrobot-v1 (obs: cos t1, sin t1, cos t2, sin t2, dt1, dt2): the tip above the bar,
+    ``-cos(t1) - cos(t1 + t2) > 1``.
+    """
+    cos1, sin1, cos2, sin2 = next_obs[..., 0], next_obs[..., 1], next_obs[..., 2], next_obs[..., 3]
+    return -cos1 - (cos1 * cos2 - sin1 * sin2) > 1.0
+
+
+def mountain_car_discrete_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+    """MountainCar-v0: terminates at the goal (position >= 0.5, velocity >= 0)."""
+    return (next_obs[..., 0] >= 0.5) & (next_obs[..., 1] >= 0.0)
+
+
 for _key in ("HalfCheetah", "Swimmer", "Reacher", "Pendulum", "Pusher"):
     register_termination_fn(_key, no_termination)
 register_termination_fn("Hopper", hopper_termination)
@@ -256,6 +276,9 @@ register_termination_fn("Humanoid", humanoid_termination)
 register_termination_fn("InvertedPendulum", inverted_pendulum_termination)
 register_termination_fn("InvertedDoublePendulum", inverted_double_pendulum_termination)
 register_termination_fn("MountainCarContinuous", mountain_car_termination)
+register_termination_fn("CartPole", cartpole_termination)
+register_termination_fn("Acrobot", acrobot_termination)
+register_termination_fn("MountainCar", mountain_car_discrete_termination)
 
 register_reward_fn("Pendulum", pendulum_reward)
 register_reward_fn("MountainCarContinuous", mountain_car_reward)

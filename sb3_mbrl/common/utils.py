@@ -62,12 +62,15 @@ def resolve_termination(
     :param env: the training env (for its task id)
     :param task_key: task key saved earlier (used when ``env`` is None, e.g. at load time)
     :param termination_fn: the user's termination function or None
-    :param learn_termination: force the learned head on/off (None: on iff no function is available)
+    :param learn_termination: force the learned head on/off (None: on iff no function is available); True with
+        no user ``termination_fn`` uses the learned head even where the task's function is known
     :return: ``(function or None, learn_termination, human-readable source)``
     """
     key = vec_env_task_key(env) or task_key
     if termination_fn is not None:
         fn, source = termination_fn, "the user termination_fn"
+    elif learn_termination:
+        fn, source = None, ""
     else:
         fn = tasks.get_termination_fn(key)
         source = f"the known termination function of {key}" if fn is not None else ""

@@ -38,7 +38,8 @@ class DynaDQN(ModelBasedMixin, DQN):
     :class:`~sb3_mbrl.common.model_based.ModelBasedMixin`.
 
     Imagined terminations come from ``termination_fn``, else the known function of the env's task
-    (``sb3_mbrl.common.tasks``), else a learned termination head (CartPole: learned).
+    (``sb3_mbrl.common.tasks``: CartPole, Acrobot and MountainCar among the discrete-action tasks), else a learned
+    termination head; ``learn_termination=True`` uses the learned head even where the function is known.
 
     Defaults are chosen for CartPole-v1 (see ``benchmarks/README.md``). The DQN part is the rl-zoo's tuned
     CartPole-v1 DQN (``learning_rate=2.3e-3``, ``batch_size=64``, ``buffer_size=100_000``, ``learning_starts=1000``,
@@ -47,10 +48,10 @@ class DynaDQN(ModelBasedMixin, DQN):
     that with ``real_ratio=0.5`` each rollout replays as many real rows as the zoo's DQN. The model part is small
     (5 members / 3 elites of two hidden layers of 64), refitted every 1,000 env steps for at most 1,000 gradient
     steps (early stopping otherwise), 20 one-step rollouts per env step, one epoch (1,000 env steps) of imagined
-    data kept, and a termination head whose terminal rows weigh 5 (CartPole has no known termination function in
-    ``sb3_mbrl.common.tasks``: a missed imagined termination teaches the agent that falling is harmless, a false
-    one only makes it more careful). ``exploration_fraction`` is a fraction of the ``total_timesteps`` of
-    ``learn()`` (the zoo trains CartPole for 50k steps).
+    data kept, and, where the termination is learned, a head whose terminal rows weigh 5 (a missed imagined
+    termination teaches the agent that falling is harmless, a false one only makes it more careful).
+    ``exploration_fraction`` is a fraction of the ``total_timesteps`` of ``learn()`` (the zoo trains CartPole for
+    50k steps).
 
     :param policy: The policy model to use (MlpPolicy, CnnPolicy, ...); the dynamics model needs flat Box
         observations, so in practice MlpPolicy
@@ -109,7 +110,8 @@ class DynaDQN(ModelBasedMixin, DQN):
         one-hot); default: the known function of the env's task, else a learned head
     :param reward_fn: ``f(obs, action, next_obs) -> float tensor`` (one-hot ``action``) to use instead of the
         learned reward
-    :param learn_termination: learn a termination classifier (None: iff no termination function is known)
+    :param learn_termination: learn a termination classifier and use it (None: iff no termination function is
+        known; True: also where the task's function is known, unless a ``termination_fn`` is given)
     :param termination_pos_weight: weight of terminal rows in the learned termination head's cross-entropy
         (terminations are rare: above 1 it misses fewer of them, at the price of more false ones)
     :param verbose: Verbosity level: 0 for no output, 1 for info messages (model fits), 2 for debug messages

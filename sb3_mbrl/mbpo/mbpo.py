@@ -90,7 +90,8 @@ class MBPO(ModelBasedMixin, SAC):
     :param termination_fn: ``f(obs, action, next_obs) -> bool tensor`` for imagined terminations (env-space
         actions); default: the known function of the env's task, else a learned head
     :param reward_fn: ``f(obs, action, next_obs) -> float tensor`` to use instead of the learned reward
-    :param learn_termination: learn a termination classifier (None: iff no termination function is known)
+    :param learn_termination: learn a termination classifier and use it (None: iff no termination function is
+        known; True: also where the task's function is known, unless a ``termination_fn`` is given)
     :param verbose: Verbosity level: 0 no output, 1 info messages (model fits), 2 debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.

@@ -96,7 +96,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     :param termination_fn: ``f(obs, action, next_obs) -> (batch,) bool`` for planned terminations; default: the
         task's known termination function, else a learned head (see ``learn_termination``)
     :param learn_reward: learn the reward with the model (None: iff no reward function is available)
-    :param learn_termination: learn a termination classifier (None: iff no termination function is available)
+    :param learn_termination: learn a termination classifier and use it (None: iff no termination function is
+        available; True: also where the task's function is known, unless a ``termination_fn`` is given)
     :param planning_dtype: None (float32) or ``"bfloat16"`` (``"float16"``): run the model's matmuls under
         ``torch.autocast`` while planning. Off by default (see ``benchmarks/results/pets_planning_time.json`` for
         speed and returns)
