@@ -115,11 +115,6 @@ def median_steps(values: list[int | None]) -> float | None:
     return None if not np.isfinite(med) else med
 
 
-def cartpole_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    """Gymnasium CartPole-v1's termination (|x| > 2.4 or |theta| > 12 degrees): only with --known-termination."""
-    return (next_obs[:, 0].abs() > 2.4) | (next_obs[:, 2].abs() > 12 * 2 * np.pi / 360)
-
-
 def dyna_dqn_setting(name: str, dyna_kwargs: dict[str, Any]) -> Any:
     """A DynaDQN hyperparameter as the benchmark uses it: the override, else DynaDQN's default."""
     if name in dyna_kwargs:
@@ -240,15 +235,16 @@ def main() -> None:
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--dyna-kwargs", type=json.loads, default={}, help="JSON dict of DynaDQN overrides")
     parser.add_argument(
-        "--known-termination", action="store_true", help="give DynaDQN CartPole's true termination function (ablation)"
+        "--learned-termination", action="store_true",
+        help="DynaDQN imagines terminations with its learned head instead of CartPole's known function (ablation)",
     )
     parser.add_argument("--out", default=os.path.join(HERE, "results", "dyna_dqn_cartpole.json"))
     parser.add_argument("--print-evals", action="store_true", help="print every evaluation")
     parser.add_argument("--stop-when-solved", action="store_true", help="quick checks only (curves end early)")
     parser.add_argument("--plot-only", action="store_true")
     args = parser.parse_args()
-    if args.known_termination:
-        args.dyna_kwargs["termination_fn"] = cartpole_termination
+    if args.learned_termination:
+        args.dyna_kwargs["learn_termination"] = True
     zoo = zoo_hyperparams()
     if args.total_timesteps is None:
         args.total_timesteps = int(zoo["n_timesteps"])
@@ -275,7 +271,7 @@ def main() -> None:
         metric="env steps (and gradient updates) at the third of the first three consecutive evaluations >= 475",
         zoo_dqn_hyperparams={k: (v if not isinstance(v, float) else float(v)) for k, v in zoo.items()},
         dyna_dqn_overrides={k: v for k, v in args.dyna_kwargs.items() if k != "termination_fn"},
-        dyna_dqn_termination="CartPole's true termination function" if args.known_termination else "learned",
+        dyna_dqn_termination="learned head" if args.learned_termination else "CartPole's known function (registry)",
         dyna_dqn_and_dqn_matched_dqn_settings=dqn_side(args.dyna_kwargs),
         dyna_dqn_model_settings={
             k: dyna_dqn_setting(k, args.dyna_kwargs)

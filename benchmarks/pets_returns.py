@@ -163,6 +163,8 @@ def run_one(task: str, seed: int, out: Path, overrides: dict) -> None:
 
     model.learn(10**8, callback=Episodes())
     save()
+    if os.environ.get("PETS_SAVE_DIR"):  # the trained agent, for later checks (e.g. benchmarks/pets_bf16_returns.py)
+        model.save(Path(os.environ["PETS_SAVE_DIR"]) / f"{task}_seed{seed}.zip")
 
 
 def report(command: str) -> None:
