@@ -242,7 +242,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         term_fn, learn_termination, self.termination_source = resolve_termination(
             self.env, self._task_key, self.termination_fn, self.learn_termination
         )
-        obs_preprocess = self.model_obs_preprocess
+        # agents saved before model_obs_preprocess existed were built on raw observations
+        obs_preprocess = getattr(self, "model_obs_preprocess", None)
         if isinstance(obs_preprocess, str):  # "auto": the task's known preprocessing, if any
             obs_preprocess = tasks.get_obs_preprocess(self._task_key)
         if self.verbose >= 1:
