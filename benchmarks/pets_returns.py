@@ -61,7 +61,7 @@ TASKS: dict[str, dict] = {
         kwargs=dict(
             ensemble_size=5, n_elites=5, model_hidden_sizes=(64, 64), model_batch_size=32, model_max_epochs=300,
             model_patience=300, planner="cem", planner_kwargs=dict(population_size=100, iterations=3), horizon=20,
-            n_particles=1, propagation="mean", learning_starts=50, model_train_freq=-1,
+            n_particles=5, propagation="fixed", learning_starts=50, model_train_freq=-1,
         ),
         reward_fn="inverted_pendulum_planning_reward",
     ),
@@ -79,6 +79,7 @@ TASKS: dict[str, dict] = {
             ensemble_size=5, n_elites=5, model_hidden_sizes=(200, 200, 200), model_batch_size=64, model_max_epochs=100,
             model_patience=100, planner="icem", planner_kwargs=dict(population_size=200, iterations=3), horizon=25,
             n_particles=5, propagation="fixed", learning_starts=200, model_train_freq=-1,
+            model_obs_preprocess="auto",  # the default: sin/cos of the pole angle (tasks.cartpole_swingup_obs_preprocess)
         ),
     ),
 }
