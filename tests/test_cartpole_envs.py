@@ -62,8 +62,9 @@ def test_namespaced_task_keys():
     assert tasks.get_termination_fn(env) is tasks.no_termination
     assert tasks.get_reward_fn(CARTPOLE_CONTINUOUS_ID) is tasks.cartpole_continuous_reward
     assert tasks.get_termination_fn("sb3_mbrl/CartPoleContinuous-v1") is tasks.cartpole_continuous_termination
-    # the namespace is part of the key: Gymnasium's discrete CartPole is a different task
-    assert tasks.get_termination_fn("CartPole-v1") is None
+    # the namespace is part of the key: Gymnasium's discrete CartPole is a different task (its own entry)
+    assert tasks.get_termination_fn("CartPole-v1") is tasks.cartpole_termination
+    assert tasks.get_reward_fn("CartPole-v1") is None
 
 
 def test_balance_reward_and_termination_match_env():
@@ -189,3 +190,19 @@ def test_swingup_force_and_rail():
     for _ in range(100):
         obs, *_ = env.step(np.array([3.0], dtype=np.float32))
     assert obs[0] == pytest.approx(env.rail_limit) and abs(obs[2]) < 1e-6  # stopped at the end of the rail
+
+
+@pytest.mark.parametrize("env_id", ["sb3_mbrl/CartPoleContinuous-v0", "sb3_mbrl/CartPoleSwingUp-v0"])
+def test_rgb_array_render(env_id):
+    env = gym.make(env_id, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    assert (frame != 255).any()  # something is drawn
+    first = frame.copy()
+    for _ in range(10):
+        env.step(env.action_space.high)
+    assert not np.array_equal(env.render(), first)  # the cart moved
+    plain = gym.make(env_id)
+    plain.reset(seed=0)
+    assert plain.render() is None  # no render_mode: nothing to draw

@@ -25,6 +25,34 @@ CARTPOLE_CONTINUOUS_ID = "sb3_mbrl/CartPoleContinuous-v0"
 CARTPOLE_SWINGUP_ID = "sb3_mbrl/CartPoleSwingUp-v0"
 
 
+def render_cartpole(cart_x: float, pole_angle: float, pole_length: float, rail: float, size=(240, 480)) -> np.ndarray:
+    """
+    An RGB frame (``uint8``, ``(height, width, 3)``) of a cart on a rail with its pole, drawn with numpy only.
+
+    :param cart_x: cart position (m)
+    :param pole_angle: pole angle from upright, counter-clockwise positive (rad)
+    :param pole_length: drawn pole length (m)
+    :param rail: half-length of the drawn rail (m)
+    :param size: ``(height, width)`` in pixels
+    """
+    height, width = size
+    frame = np.full((height, width, 3), 255, dtype=np.uint8)
+    scale = width / (2.0 * rail * 1.1)
+    ground = int(height * 0.6)
+    frame[ground, :] = (80, 80, 80)
+    cx = int(width / 2 + cart_x * scale)
+    half_w, half_h = int(0.25 * scale), int(0.12 * scale)
+    frame[max(ground - half_h, 0) : ground + half_h, max(cx - half_w, 0) : max(cx + half_w, 0)] = (40, 40, 160)
+    # the pole: points along the segment from the pivot
+    t = np.linspace(0.0, 1.0, 200)[:, None]
+    px = cx - t * pole_length * scale * math.sin(pole_angle)
+    py = ground - half_h - t * pole_length * scale * math.cos(pole_angle)
+    for dx in (-1, 0, 1):
+        cols, rows = np.clip(px[:, 0] + dx, 0, width - 1).astype(int), np.clip(py[:, 0], 0, height - 1).astype(int)
+        frame[rows, cols] = (200, 80, 40)
+    return frame
+
+
 class CartPoleContinuousEnv(gym.Env):
     """
     Cart-pole balancing with a continuous force, matching mbrl-lib 0.2.0's ``mbrl.env.cartpole_continuous``.
@@ -39,10 +67,10 @@ class CartPoleContinuousEnv(gym.Env):
     Reward 1 per step, the terminating step included; termination when ``|x| > 2.4`` or ``|theta| > 12`` degrees
     (:func:`sb3_mbrl.common.tasks.cartpole_continuous_termination`). Registered with a 200-step ``TimeLimit``.
 
-    :param render_mode: unused (no rendering), accepted for ``gym.make``
+    :param render_mode: None or ``"rgb_array"`` (a simple numpy drawing, e.g. for video recording)
     """
 
-    metadata: dict[str, Any] = {"render_modes": [], "render_fps": 50}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}
 
     gravity = 9.8
     masscart = 1.0
@@ -106,6 +134,12 @@ class CartPoleContinuousEnv(gym.Env):
             reward = 0.0
         return self._obs(), reward, terminated, False, {}
 
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array" or self.state is None:
+            return None
+        x, _, theta, _ = self.state
+        return render_cartpole(float(x), -float(theta), 2 * self.length, self.x_threshold)
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         self.state = self.np_random.uniform(low=-0.05, high=0.05, size=(4,)).astype(np.float64)
@@ -138,10 +172,10 @@ class CartPoleSwingUpEnv(gym.Env):
     stops (its velocity towards the end is zeroed), instead of MuJoCo's soft joint limit. Time scales therefore
     match PETS's task, but trajectories are not numerically identical to it.
 
-    :param render_mode: unused (no rendering), accepted for ``gym.make``
+    :param render_mode: None or ``"rgb_array"`` (a simple numpy drawing, e.g. for video recording)
     """
 
-    metadata: dict[str, Any] = {"render_modes": [], "render_fps": 25}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 25}
 
     pole_length = tasks.CARTPOLE_SWINGUP_POLE_LENGTH
     masscart = 10.5
@@ -206,6 +240,12 @@ class CartPoleSwingUpEnv(gym.Env):
         dist_sq = (x - length * math.sin(theta)) ** 2 + (length * math.cos(theta) + length) ** 2
         reward = math.exp(-dist_sq / length**2) - tasks.CARTPOLE_SWINGUP_ACTION_COST * float(np.sum(u**2))
         return self.state.astype(np.float32), reward, False, False, {}
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array" or self.state is None:
+            return None
+        x, theta = self.state[0], self.state[1]
+        return render_cartpole(float(x), math.pi - float(theta), self.pole_length, self.rail_limit)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
