@@ -37,9 +37,12 @@ CONFIGS: dict[str, dict] = {
         learning_starts=250, epoch_length=250, model_train_freq=250, rollout_schedule=(1, 15, 1, 1),
         rollouts_per_step=400, gradient_steps=10, real_ratio=0.05,
     ),
+    # Pendulum (not in the paper): InvertedPendulum's schedule, 20 updates per step, small nets, gamma 0.98 (a sweep of
+    # seed 0-2 runs to 2,000 steps is in benchmarks/README.md)
     "Pendulum-v1": dict(
         learning_starts=250, epoch_length=250, model_train_freq=250, rollout_schedule=(1, 1, 1, 1),
-        rollouts_per_step=400, gradient_steps=10, real_ratio=0.05, learning_rate=1e-3,
+        rollouts_per_step=400, gradient_steps=20, real_ratio=0.05, learning_rate=1e-3, gamma=0.98,
+        policy_kwargs=dict(net_arch=[64, 64]),
     ),
     "Hopper-v5": dict(
         learning_starts=5000, epoch_length=1000, model_train_freq=250, rollout_schedule=(20, 100, 1, 15),
