@@ -99,8 +99,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     :param learn_termination: learn a termination classifier and use it (None: iff no termination function is
         available; True: also where the task's function is known, unless a ``termination_fn`` is given)
     :param planning_dtype: None (float32) or ``"bfloat16"`` (``"float16"``): run the model's matmuls under
-        ``torch.autocast`` while planning. Off by default (see ``benchmarks/results/pets_planning_time.json`` for
-        speed and returns)
+        ``torch.autocast`` while planning. Off by default (speed: ``benchmarks/results/pets_planning_time.json``;
+        returns: ``benchmarks/results/pets_bf16_returns.json``)
     :param model_obs_preprocess: map of observations to the model's inputs, PETS's ``obs_preproc`` (e.g. an
         unwrapped angle as its sine and cosine); ``"auto"``: the task's known one
         (:func:`sb3_mbrl.common.tasks.get_obs_preprocess`: the cart-pole swing-up), None: raw observations
