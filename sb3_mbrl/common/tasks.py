@@ -250,7 +250,7 @@ def half_cheetah_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) 
 def cartpole_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     """CartPole-v1 (obs: x, x_dot, theta, theta_dot): |x| > 2.4 or |theta| > 12 degrees."""
     x, theta = next_obs[..., 0], next_obs[..., 2]
-    return (x.abs() > 2.4) | (theta.abs() > 12 * 2 * math.pi / 360)
+    return (x < -2.4) | (x > 2.4) | (theta < -12 * 2 * math.pi / 360) | (theta > 12 * 2 * math.pi / 360)
 
 
 def acrobot_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -314,14 +314,8 @@ CARTPOLE_SWINGUP_ACTION_COST = 0.01
 
 
 def cartpole_continuous_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
-    """sb3_mbrl/CartPoleContinuous-v0 (obs: x, x_dot, theta, theta_dot): |x| > 2.4 or |theta| > 12 degrees."""
-    x, theta = next_obs[..., 0], next_obs[..., 2]
-    return (
-        (x < -CARTPOLE_X_THRESHOLD)
-        | (x > CARTPOLE_X_THRESHOLD)
-        | (theta < -CARTPOLE_THETA_THRESHOLD)
-        | (theta > CARTPOLE_THETA_THRESHOLD)
-    )
+    """sb3_mbrl/CartPoleContinuous-v0: Gymnasium CartPole's termination (same observation layout)."""
+    return cartpole_termination(obs, action, next_obs)
 
 
 def cartpole_continuous_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -348,8 +342,6 @@ def cartpole_swingup_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tens
     return th.exp(-dist_sq / length**2) - CARTPOLE_SWINGUP_ACTION_COST * (action**2).sum(dim=-1)
 
 
-register_termination_fn("sb3_mbrl/CartPoleContinuous", cartpole_continuous_termination)
-register_reward_fn("sb3_mbrl/CartPoleContinuous", cartpole_continuous_reward)
 def cartpole_swingup_obs_preprocess(obs: th.Tensor) -> th.Tensor:
     """
     sb3_mbrl/CartPoleSwingUp-v0 model inputs, as PETS's cart-pole ``obs_preproc``: ``(sin theta, cos theta, x,
@@ -360,6 +352,8 @@ def cartpole_swingup_obs_preprocess(obs: th.Tensor) -> th.Tensor:
     return th.cat([th.sin(theta), th.cos(theta), obs[..., :1], obs[..., 2:]], dim=-1)
 
 
+register_termination_fn("sb3_mbrl/CartPoleContinuous", cartpole_continuous_termination)
+register_reward_fn("sb3_mbrl/CartPoleContinuous", cartpole_continuous_reward)
 register_termination_fn("sb3_mbrl/CartPoleSwingUp", no_termination)
 register_obs_preprocess("sb3_mbrl/CartPoleSwingUp", cartpole_swingup_obs_preprocess)
 register_reward_fn("sb3_mbrl/CartPoleSwingUp", cartpole_swingup_reward)
