@@ -247,10 +247,19 @@ def half_cheetah_reward(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) 
     return next_obs[..., 8] - 0.1 * (action**2).sum(dim=-1)
 
 
+CARTPOLE_X_THRESHOLD = 2.4
+CARTPOLE_THETA_THRESHOLD = 12 * 2 * math.pi / 360
+
+
 def cartpole_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     """CartPole-v1 (obs: x, x_dot, theta, theta_dot): |x| > 2.4 or |theta| > 12 degrees."""
     x, theta = next_obs[..., 0], next_obs[..., 2]
-    return (x < -2.4) | (x > 2.4) | (theta < -12 * 2 * math.pi / 360) | (theta > 12 * 2 * math.pi / 360)
+    return (
+        (x < -CARTPOLE_X_THRESHOLD)
+        | (x > CARTPOLE_X_THRESHOLD)
+        | (theta < -CARTPOLE_THETA_THRESHOLD)
+        | (theta > CARTPOLE_THETA_THRESHOLD)
+    )
 
 
 def acrobot_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -307,8 +316,6 @@ __all__ = [
 # sb3-mbrl's own continuous cart-pole tasks (sb3_mbrl.common.envs.cartpole), keyed by their namespaced ids
 # ---------------------------------------------------------------------------------------------------
 
-CARTPOLE_X_THRESHOLD = 2.4
-CARTPOLE_THETA_THRESHOLD = 12 * 2 * math.pi / 360
 CARTPOLE_SWINGUP_POLE_LENGTH = 0.6
 CARTPOLE_SWINGUP_ACTION_COST = 0.01
 
