@@ -9,7 +9,9 @@ Methods (all with the rl-zoo's CartPole-v1 DQN hyperparameters, read from rl_zoo
   and the model (DynaDQN's defaults unless ``--dyna-kwargs`` overrides them);
 - ``dqn_matched``: SB3 DQN with exactly DynaDQN's DQN settings (same ``train_freq``, ``gradient_steps`` and batch
   size, hence the same number of gradient updates on batches of the same size) and no model: the "same number of
-  gradient updates" comparison, which isolates what the imagined data brings.
+  gradient updates" comparison, which isolates what the imagined data brings;
+- ``dqn_matched_nstep`` (not in the default set): ``dqn_matched`` with SB3's n-step returns over the real replay
+  buffer, n = DynaDQN's ``imagined_n_steps``: the model-free counterpart of imagined n-step returns.
 
 Metric: env steps until the mean deterministic return over ``--n-eval-episodes`` episodes is >= 475 on three
 consecutive evaluations (the step of the third one). Results go to a JSON file (per-seed curves, steps to solve
@@ -19,7 +21,11 @@ Run (one torch thread, low priority, e.g. in the background)::
 
     OMP_NUM_THREADS=1 nohup nice -n 5 python benchmarks/dyna_dqn_cartpole.py > /tmp/dyna_dqn_bench.log 2>&1 &
 
-Runs already in the JSON are skipped (the run resumes); ``--plot-only`` redraws the PNG.
+Runs already in the JSON are skipped (the run resumes); ``--plot-only`` redraws the PNG. ``--reuse-runs FILE``
+takes the baselines' runs (``dqn``, ``dqn_matched``) from an earlier results file instead of training them again,
+when that file's protocol and DQN settings are the same as this run's (the baselines do not depend on DynaDQN's
+model settings, and seeded CPU runs reproduce exactly); reused runs carry ``reused_from``. ``--check-reuse SEED``
+retrains that seed's baselines anyway and fails if a curve differs from the reused one.
 """
 
 from __future__ import annotations
@@ -140,6 +146,9 @@ def make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[st
         return DQN(zoo["policy"], env, seed=seed, device="cpu", **params)
     if method == "dqn_matched":  # DQN with exactly DynaDQN's DQN settings (same updates per step), no model
         return DQN(zoo["policy"], env, seed=seed, device="cpu", **{**params, **dqn_side(dyna_kwargs)})
+    if method == "dqn_matched_nstep":  # the same, with n-step returns over real replay data
+        n = dyna_dqn_setting("imagined_n_steps", dyna_kwargs)
+        return DQN(zoo["policy"], env, seed=seed, device="cpu", **{**params, **dqn_side(dyna_kwargs), "n_steps": n})
     if method == "dyna_dqn":
         return DynaDQN(zoo["policy"], env, seed=seed, device="cpu", **{**params, **dqn_side(dyna_kwargs), **dyna_kwargs})
     raise ValueError(f"unknown method {method}")
@@ -181,7 +190,7 @@ def summarise(results: dict[str, Any]) -> None:
             wall_s=[round(r["wall_s"], 1) for r in runs],
         )
     dyna = summary.get("dyna_dqn", {}).get("median_steps_to_solve")
-    for base in ("dqn", "dqn_matched"):
+    for base in ("dqn", "dqn_matched", "dqn_matched_nstep"):
         ref = summary.get(base, {}).get("median_steps_to_solve")
         if dyna is not None and ref is not None:
             summary[f"dyna_dqn_over_{base}_median_steps"] = dyna / ref
@@ -194,11 +203,12 @@ def plot(results: dict[str, Any], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colors = {"dqn": "tab:blue", "dqn_matched": "tab:green", "dyna_dqn": "tab:red"}
+    colors = {"dqn": "tab:blue", "dqn_matched": "tab:green", "dyna_dqn": "tab:red", "dqn_matched_nstep": "tab:olive"}
     labels = {
         "dqn": "DQN (rl-zoo)",
         "dqn_matched": "DQN, DynaDQN's gradient steps",
         "dyna_dqn": "DynaDQN",
+        "dqn_matched_nstep": "DQN, DynaDQN's gradient steps, real n-step returns",
     }
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
     for method in results["settings"]["methods"]:
@@ -226,6 +236,26 @@ def plot(results: dict[str, Any], path: str) -> None:
     plt.close(fig)
 
 
+# settings a baseline's run depends on (a reused run must agree on all of them)
+BASELINE_KEYS = ("env_id", "total_timesteps", "eval_freq", "n_eval_episodes", "eval_env_seed", "zoo_dqn_hyperparams")
+
+
+def reusable_runs(path: str, settings: dict[str, Any], methods: list[str]) -> list[dict[str, Any]]:
+    """The ``dqn``/``dqn_matched`` runs of an earlier results file whose settings are this run's."""
+    with open(path) as f:
+        old = json.load(f)
+    for key in BASELINE_KEYS:
+        if old["settings"].get(key) != settings[key]:
+            raise ValueError(f"--reuse-runs {path}: its {key} {old['settings'].get(key)!r} is not {settings[key]!r}")
+    key = "dyna_dqn_and_dqn_matched_dqn_settings"
+    matched_ok = old["settings"].get(key) == settings[key]
+    if "dqn_matched" in methods and not matched_ok:
+        raise ValueError(f"--reuse-runs {path}: its {key} {old['settings'].get(key)!r} is not {settings[key]!r}")
+    keep = [m for m in ("dqn", "dqn_matched") if m in methods]
+    return [{**r, "reused_from": os.path.relpath(path, os.path.join(HERE, ".."))}
+            for r in old["runs"] if r["method"] in keep and r["seed"] in settings["seeds"]]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--methods", nargs="+", default=["dqn", "dyna_dqn", "dqn_matched"])
@@ -242,6 +272,9 @@ def main() -> None:
     parser.add_argument("--print-evals", action="store_true", help="print every evaluation")
     parser.add_argument("--stop-when-solved", action="store_true", help="quick checks only (curves end early)")
     parser.add_argument("--plot-only", action="store_true")
+    parser.add_argument("--reuse-runs", default=None, help="results JSON to take the dqn/dqn_matched runs from")
+    parser.add_argument("--check-reuse", type=int, nargs="*", default=[],
+                        help="seeds whose reused baseline runs are retrained and compared (must be identical)")
     args = parser.parse_args()
     if args.learned_termination:
         args.dyna_kwargs["learn_termination"] = True
@@ -279,6 +312,7 @@ def main() -> None:
                 "ensemble_size", "n_elites", "model_hidden_sizes", "model_learning_rate", "model_batch_size",
                 "model_patience", "model_max_epochs", "model_max_steps", "model_train_freq", "rollouts_per_step",
                 "rollout_schedule", "epoch_length", "model_retain_epochs", "real_ratio", "termination_pos_weight",
+                "imagined_n_steps",
             )
         },
     )
@@ -291,6 +325,21 @@ def main() -> None:
         torch=th.__version__,
         torch_threads=th.get_num_threads(),
     )
+    if args.reuse_runs:
+        have = {(r["method"], r["seed"]) for r in results["runs"]}
+        reused = [r for r in reusable_runs(args.reuse_runs, results["settings"], args.methods)
+                  if (r["method"], r["seed"]) not in have]
+        results["runs"].extend(reused)
+        results["settings"]["reused_runs"] = sorted({f"{r['method']} seed {r['seed']}" for r in results["runs"]
+                                                     if "reused_from" in r})
+        for seed in args.check_reuse:
+            for r in [r for r in results["runs"] if r["seed"] == seed and "reused_from" in r]:
+                fresh = run_one(r["method"], seed, args, zoo)
+                same = [c["mean_return"] for c in fresh["curve"]] == [c["mean_return"] for c in r["curve"]]
+                print(f"reuse check {r['method']} seed {seed}: identical curve: {same}", flush=True)
+                if not same:
+                    raise RuntimeError(f"{r['method']} seed {seed} does not reproduce the reused run; do not reuse it")
+                r["reproduced"] = True
     done = {(r["method"], r["seed"]) for r in results["runs"]}
     for seed in args.seeds:
         for method in args.methods:

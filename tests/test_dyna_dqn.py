@@ -347,3 +347,20 @@ def test_default_hyperparameters_solve_cartpole():
     agent.learn(20_000)
     mean, _ = evaluate_policy(agent, agent.get_env(), n_eval_episodes=10, deterministic=True)
     assert mean >= 400
+
+
+def test_imagined_n_step_returns_saved_and_continued(tmp_path):
+    agent = tiny(imagined_n_steps=2)  # TINY's rollouts are 2 steps long
+    agent.learn(400)
+    pool = agent.replay_buffer.imagined
+    gamma = agent.gamma
+    discounts = pool.discounts[: pool.size]
+    # a first step that did not terminate gets the 2-step discount, the second step (and terminal rows) one step
+    assert np.isclose(discounts, gamma**2).any() and np.isclose(discounts, gamma).any()
+    assert np.isclose(discounts, gamma).sum() + np.isclose(discounts, gamma**2).sum() == pool.size
+    assert agent.replay_buffer.sample(64).discounts is not None
+    agent.save(tmp_path / "agent.zip")
+    loaded = DynaDQN.load(tmp_path / "agent.zip", env=gym.make("CartPole-v1"), device="cpu")
+    assert loaded.imagined_n_steps == 2
+    loaded.learn(200, reset_num_timesteps=False)
+    assert np.isclose(loaded.replay_buffer.imagined.discounts[: loaded.replay_buffer.imagined_size], gamma**2).any()

@@ -208,3 +208,77 @@ def test_blocks_attached_to_td3_train_it():
     pool_obs = td3.replay_buffer.imagined.observations[: td3.replay_buffer.imagined_size]
     matches = (batch.observations.numpy()[:, None, :] == pool_obs[None]).all(-1).any(-1)
     assert matches.sum() >= 75 - 5  # 75 imagined rows (ties with real rows are negligible)
+
+
+def _rollout_chunks(rng: np.random.Generator, n: int, k: int):
+    """Random rollouts of up to k steps in the layout ImaginationCallback builds (rows alive at step t, in order)."""
+    obs = rng.normal(size=(n, k + 1, 3)).astype(np.float32)
+    rewards = rng.normal(size=(n, k)).astype(np.float32)
+    done_at = np.where(rng.random(n) < 0.5, rng.integers(0, k, n), k)  # step of termination (k: none)
+    chunks, alive = [], np.arange(n)
+    for t in range(k):
+        alive = alive[done_at[alive] >= t]
+        done = (done_at[alive] == t).astype(np.float32)
+        chunks.append((obs[alive, t], np.zeros((len(alive), 1), np.float32), obs[alive, t + 1], rewards[alive, t], done))
+    return chunks, obs, rewards, done_at
+
+
+@pytest.mark.parametrize("n_steps", [2, 3, 10])
+def test_imagined_n_step_rows_match_brute_force(n_steps):
+    gamma, k = 0.9, 5
+    chunks, obs, rewards, done_at = _rollout_chunks(np.random.default_rng(0), 40, k)
+    rows = ImaginationCallback(n_steps=n_steps)._n_step_rows(chunks, gamma)
+    assert [len(r[0]) for r in rows] == [len(c[0]) for c in chunks]
+    for t, (o, _, next_o, ret, done, discount) in enumerate(rows):
+        ids = [i for i in range(len(obs)) if done_at[i] >= t]
+        for row, i in enumerate(ids):
+            last = min(t + n_steps, k, done_at[i] + 1)  # steps t .. last - 1 are summed
+            expected = sum(gamma ** (j - t) * rewards[i, j] for j in range(t, last))
+            assert np.allclose(o[row], obs[i, t])
+            assert np.isclose(ret[row], expected, atol=1e-5)
+            assert np.allclose(next_o[row], obs[i, last])
+            assert done[row] == float(done_at[i] < last)
+            assert np.isclose(discount[row], gamma ** (last - t))
+
+
+def test_buffer_n_step_discounts():
+    buffer = ModelAugmentedReplayBuffer(1000, OBS, ACT, device="cpu", real_ratio=0.5, model_buffer_size=500)
+    fill(buffer, 200, reward=1.0)
+    obs, actions, next_obs, rewards, dones = imagined(100)
+    with pytest.raises(ValueError, match="gamma"):
+        buffer.add_imagined(obs, actions, next_obs, rewards, dones, discounts=np.full(100, 0.5, np.float32))
+    buffer.add_imagined(obs, actions, next_obs, rewards, dones)  # one-step rows: SB3's batches without discounts
+    assert buffer.sample(64).discounts is None
+    buffer.gamma = 0.99
+    buffer.add_imagined(obs, actions, next_obs, rewards, dones, discounts=np.full(100, 0.5, np.float32))
+    batch = buffer.sample(256)
+    real = batch.rewards.flatten() == 1.0
+    assert th.allclose(batch.discounts.flatten()[real], th.tensor(0.99))
+    # imagined rows: their own discount, or gamma for the one-step rows added before
+    assert set(np.round(batch.discounts.flatten()[~real].double().numpy(), 4)) == {0.5, 0.99}
+    buffer.resize_imagined(150)  # the newest 150 rows survive a resize with their discounts (oldest first)
+    assert buffer.imagined_size == 150
+    assert np.isnan(buffer.imagined.discounts[:50]).all() and np.allclose(buffer.imagined.discounts[50:150], 0.5)
+    # buffers pickled before the option load with one-step rows
+    state = buffer.__dict__.copy()
+    for key in ("gamma", "_n_step_imagined"):
+        state.pop(key)
+    state["imagined"].__dict__.pop("discounts")
+    restored = ModelAugmentedReplayBuffer.__new__(ModelAugmentedReplayBuffer)
+    restored.__setstate__(state)
+    restored.imagined.__setstate__(state["imagined"].__dict__.copy())
+    assert restored.gamma is None and np.isnan(restored.imagined.discounts).all()
+
+
+def test_mbpo_imagined_n_steps_reach_sac_batches():
+    model = MBPO("MlpPolicy", "Pendulum-v1", seed=0, imagined_n_steps=3, **{**TINY, "rollout_schedule": (0, 1, 3, 3)})
+    model.learn(100)
+    buffer = model.replay_buffer
+    size = buffer.imagined_size
+    assert size == 3 * TINY["rollouts_per_step"] * TINY["model_train_freq"]  # Pendulum never terminates
+    discounts = buffer.imagined.discounts[:size]
+    gamma = model.gamma
+    assert np.allclose(np.sort(np.unique(np.round(discounts, 6))), np.round([gamma**3, gamma**2, gamma], 6))
+    assert buffer.sample(32).discounts is not None
+    with pytest.raises(ValueError, match="imagined_n_steps"):
+        MBPO("MlpPolicy", "Pendulum-v1", imagined_n_steps=0, **TINY)

@@ -49,11 +49,16 @@ class ImaginedTransitions:
         self.actions = np.zeros((capacity, self.action_dim), dtype=self.action_dtype)
         self.rewards = np.zeros((capacity,), dtype=np.float32)
         self.dones = np.zeros((capacity,), dtype=np.float32)
+        # bootstrap discount of each row (n-step imagined returns); NaN: the algorithm's gamma (one-step rows)
+        self.discounts = np.full((capacity,), np.nan, dtype=np.float32)
 
     def _ordered(self) -> tuple[np.ndarray, ...]:
         """Contents from oldest to newest."""
         idx = (np.arange(self.size) + (self.pos - self.size)) % self.capacity
-        return self.observations[idx], self.actions[idx], self.next_observations[idx], self.rewards[idx], self.dones[idx]
+        return (
+            self.observations[idx], self.actions[idx], self.next_observations[idx], self.rewards[idx], self.dones[idx],
+            self.discounts[idx],
+        )
 
     def resize(self, capacity: int) -> None:
         """Change the capacity, keeping the newest transitions (MBPO reallocates its model pool this way)."""
@@ -66,13 +71,25 @@ class ImaginedTransitions:
         if len(old[0]):
             self.add(*(x[-capacity:] for x in old))
 
-    def add(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray, dones: np.ndarray) -> None:
-        """Add a batch of transitions at once (vectorised ring-buffer write)."""
+    def add(
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
+        discounts: np.ndarray | None = None,
+    ) -> None:
+        """
+        Add a batch of transitions at once (vectorised ring-buffer write).
+
+        :param discounts: per-row bootstrap discount (``gamma ** n`` for an n-step return); None: one-step rows
+            (the algorithm's gamma)
+        """
         n = len(obs)
         if n == 0:
             return
+        if discounts is None:
+            discounts = np.full((n,), np.nan, dtype=np.float32)
         if n > self.capacity:  # only the newest fit
-            obs, actions, next_obs, rewards, dones = (x[-self.capacity :] for x in (obs, actions, next_obs, rewards, dones))
+            obs, actions, next_obs, rewards, dones, discounts = (
+                x[-self.capacity :] for x in (obs, actions, next_obs, rewards, dones, discounts)
+            )
             n = self.capacity
         idx = (self.pos + np.arange(n)) % self.capacity
         self.observations[idx] = obs
@@ -80,11 +97,17 @@ class ImaginedTransitions:
         self.next_observations[idx] = next_obs
         self.rewards[idx] = np.asarray(rewards).reshape(n)
         self.dones[idx] = np.asarray(dones).reshape(n)
+        self.discounts[idx] = np.asarray(discounts).reshape(n)
         self.pos = int((self.pos + n) % self.capacity)
         self.size = int(min(self.size + n, self.capacity))
 
     def clear(self) -> None:
         self.pos = self.size = 0
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        if "discounts" not in state:  # pickled before n-step rows existed: every row is one-step
+            self.discounts = np.full((self.capacity,), np.nan, dtype=np.float32)
 
 
 class ModelAugmentedReplayBuffer(ReplayBuffer):
@@ -105,6 +128,9 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
     :param handle_timeout_termination: do not treat time-limit truncations as terminations
     :param real_ratio: fraction of real transitions in each sampled batch (MBPO: 0.05)
     :param model_buffer_size: initial capacity of the imagined pool (the imagination callback resizes it)
+    :param gamma: the algorithm's discount factor; needed only once imagined n-step rows (with their own
+        bootstrap discount) are stored: batches then carry SB3's ``discounts`` field, ``gamma`` for one-step rows
+        (the imagination callback sets it from the algorithm)
     """
 
     def __init__(
@@ -118,6 +144,7 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
         handle_timeout_termination: bool = True,
         real_ratio: float = 0.05,
         model_buffer_size: int = 100_000,
+        gamma: float | None = None,
     ) -> None:
         if optimize_memory_usage:
             raise ValueError(
@@ -131,9 +158,16 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
             optimize_memory_usage=False, handle_timeout_termination=handle_timeout_termination,
         )
         self.real_ratio = real_ratio
+        self.gamma = gamma
+        self._n_step_imagined = False  # set once a row with its own discount is stored
         self.imagined = ImaginedTransitions(
             model_buffer_size, self.obs_shape, self.action_dim, observation_space.dtype, self.actions.dtype
         )
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.__dict__.setdefault("gamma", None)  # buffers pickled before n-step imagined rows existed
+        self.__dict__.setdefault("_n_step_imagined", False)
 
     # ----------------------------------------------------------------- real data for the model
 
@@ -172,10 +206,23 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
     # ----------------------------------------------------------------- imagined data
 
     def add_imagined(
-        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray, dones: np.ndarray
+        self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
+        discounts: np.ndarray | None = None,
     ) -> None:
-        """Store a batch of imagined transitions (raw observations, buffer-space actions)."""
-        self.imagined.add(obs, actions, next_obs, rewards, dones)
+        """
+        Store a batch of imagined transitions (raw observations, buffer-space actions).
+
+        :param discounts: per-row bootstrap discount of n-step rows (``rewards`` then holds the discounted
+            n-step sum and ``next_obs`` the observation n steps later); None: one-step rows
+        """
+        if discounts is not None:
+            if self.gamma is None:
+                raise ValueError(
+                    "Imagined n-step rows need the algorithm's discount for the real rows: set the buffer's gamma "
+                    "(replay_buffer_kwargs=dict(gamma=...)) before adding rows with discounts."
+                )
+            self._n_step_imagined = True
+        self.imagined.add(obs, actions, next_obs, rewards, dones, discounts)
 
     def resize_imagined(self, capacity: int) -> None:
         self.imagined.resize(capacity)
@@ -191,11 +238,15 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
             return super().sample(batch_size, env=env)
         parts = []
         if n_real > 0:
-            parts.append(super().sample(n_real, env=env))
+            real = super().sample(n_real, env=env)
+            if self._n_step_imagined:  # one-step real rows bootstrap with gamma
+                real = real._replace(discounts=th.full_like(real.rewards, float(self.gamma)))  # type: ignore[arg-type]
+            parts.append(real)
         parts.append(self._sample_imagined(n_imagined, env))
         if len(parts) == 1:
             return parts[0]
-        return ReplayBufferSamples(*(th.cat([p[i] for p in parts], dim=0) for i in range(5)))
+        fields = 6 if self._n_step_imagined else 5
+        return ReplayBufferSamples(*(th.cat([p[i] for p in parts], dim=0) for i in range(fields)))
 
     def _sample_imagined(self, n: int, env: VecNormalize | None) -> ReplayBufferSamples:
         idx = np.random.randint(0, self.imagined.size, size=n)
@@ -207,4 +258,8 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
             im.dones[idx].reshape(-1, 1),
             self._normalize_reward(im.rewards[idx].reshape(-1, 1), env),
         )
-        return ReplayBufferSamples(*tuple(map(self.to_torch, data)))
+        if not self._n_step_imagined:
+            return ReplayBufferSamples(*tuple(map(self.to_torch, data)))
+        discounts = im.discounts[idx].reshape(-1, 1)
+        discounts = np.where(np.isnan(discounts), np.float32(self.gamma), discounts)  # type: ignore[arg-type]
+        return ReplayBufferSamples(*tuple(map(self.to_torch, (*data, discounts))))

@@ -188,6 +188,13 @@ class ImaginationCallback(BaseCallback):
     :param rollout_batch_size: rollouts imagined together in one batch (bounds peak memory)
     :param policy_fn: ``f(algorithm) -> (obs tensor -> buffer-space actions)``; default: the policy's stochastic
         actions, epsilon-greedy for algorithms with an ``exploration_rate`` (DQN)
+    :param n_steps: n-step returns inside the imagined rollouts (model-based value expansion,
+        https://arxiv.org/abs/1803.00101): the row of step t holds the discounted reward sum of steps t .. t+n-1
+        (fewer where the rollout terminates or ends first), the observation n steps later and the bootstrap
+        discount ``gamma ** n`` in SB3's ``discounts`` field, which DQN, SAC, TD3 and TQC use as their target's
+        discount. The rollout follows the current policy, so these returns are on-policy (unlike n-step returns
+        over old replay data). 1 (default): one-step rows, as in MBPO; it only matters with rollouts longer than one
+        step. With ``VecNormalize(norm_reward=True)`` the n-step sum is scaled (and clipped) as one reward.
     :param verbose: verbosity level
     """
 
@@ -199,10 +206,14 @@ class ImaginationCallback(BaseCallback):
         model_retain_epochs: int = 1,
         rollout_batch_size: int = 50_000,
         policy_fn: Callable[[Any], Callable[[th.Tensor], th.Tensor]] | None = None,
+        n_steps: int = 1,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
         rollout_length(rollout_schedule, 0)  # validates
+        if int(n_steps) != n_steps or n_steps < 1:
+            raise ValueError(f"n_steps (imagined n-step returns) must be an integer >= 1, got {n_steps}")
+        self.n_steps = int(n_steps)
         self.rollouts_per_step = rollouts_per_step
         self.rollout_schedule = tuple(rollout_schedule)
         self.epoch_length = epoch_length
@@ -217,6 +228,10 @@ class ImaginationCallback(BaseCallback):
         self._fits_seen = getattr(self.model, "_n_model_fits", 0)
         if self.policy_fn is None:
             self.policy_fn = epsilon_greedy_policy_fn if hasattr(self.model, "exploration_rate") else sac_like_policy_fn
+        if self.n_steps > 1:
+            if not hasattr(self.model, "gamma"):
+                raise ValueError("Imagined n-step returns need the algorithm's discount factor (its `gamma`)")
+            _augmented_buffer(self.model).gamma = float(self.model.gamma)
 
     def _on_step(self) -> bool:
         return True
@@ -294,8 +309,48 @@ class ImaginationCallback(BaseCallback):
             chunks.append((obs, actions.cpu().numpy(), next_obs, reward, done.astype(np.float32)))
             n_terminated += int(done.sum())
             obs = next_obs[~done]
+        if self.n_steps > 1:
+            chunks = self._n_step_rows(chunks, float(self.model.gamma))
         total = 0
         for chunk in chunks:
             buffer.add_imagined(*chunk)
             total += len(chunk[0])
         return total, n_terminated
+
+    def _n_step_rows(self, chunks: list[tuple[np.ndarray, ...]], gamma: float) -> list[tuple[np.ndarray, ...]]:
+        """
+        Turn the one-step rows of a rollout batch into n-step rows (with a sixth element, the discount).
+
+        ``chunks[t]`` holds the rows alive at step t, in order; the rows alive at t + 1 are those of ``chunks[t]``
+        not done at t. Row i of step t gets ``sum_j gamma**j r[t+j]`` over ``j < m``, where m is n, or fewer
+        steps if the rollout terminates (done, no bootstrap) or its imagined steps run out (bootstrap from the
+        last imagined observation with ``gamma**m``).
+        """
+        k = len(chunks)
+        # index of each row of step t among the rows of step t + 1 (-1: done at t)
+        nxt = []
+        for t in range(k):
+            alive = chunks[t][4] < 0.5
+            nxt.append(np.where(alive, np.cumsum(alive) - 1, -1))
+        out = []
+        for t in range(k):
+            obs, actions, next_obs, reward, done = chunks[t]
+            ret = reward.astype(np.float64).copy()
+            last_next, last_done = next_obs.copy(), done.copy()
+            discount = np.full(len(obs), gamma, dtype=np.float64)
+            pos = nxt[t].copy()  # where each row continues at step t + 1 (-1: it stopped)
+            for j in range(1, self.n_steps):
+                if t + j >= k:
+                    break
+                going = pos >= 0
+                if not going.any():
+                    break
+                p = pos[going]
+                _, _, next_j, reward_j, done_j = chunks[t + j]
+                ret[going] += discount[going] * reward_j[p]
+                last_next[going] = next_j[p]
+                last_done[going] = done_j[p]
+                discount[going] *= gamma
+                pos[going] = nxt[t + j][p]
+            out.append((obs, actions, last_next, ret.astype(np.float32), last_done, discount.astype(np.float32)))
+        return out

@@ -91,14 +91,19 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         learn_termination: bool | None,
         model_max_steps: int | None = None,
         termination_pos_weight: float = 1.0,
+        imagined_n_steps: int = 1,
     ) -> None:
         """
         Store the model hyperparameters (after the host's ``__init__``, before ``_setup_model``).
 
         ``model_max_steps`` caps the gradient steps of each fit (None: no cap), so that early fits on little data
         still get many epochs while late fits on a large buffer stay cheap; ``termination_pos_weight`` weighs the
-        terminal rows in the learned termination head's loss. Their defaults keep MBPO's behaviour.
+        terminal rows in the learned termination head's loss; ``imagined_n_steps`` makes the imagined rows n-step
+        returns under the current policy (:class:`ImaginationCallback`'s ``n_steps``). Their defaults keep MBPO's
+        behaviour.
         """
+        if int(imagined_n_steps) != imagined_n_steps or imagined_n_steps < 1:
+            raise ValueError(f"imagined_n_steps must be an integer >= 1, got {imagined_n_steps}")
         self.ensemble_size = ensemble_size
         self.n_elites = n_elites
         self.model_hidden_sizes = tuple(model_hidden_sizes)
@@ -122,6 +127,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         self.reward_fn = reward_fn
         self.learn_termination = learn_termination
         self.termination_pos_weight = termination_pos_weight
+        self.imagined_n_steps = int(imagined_n_steps)
         self._task_key = vec_env_task_key(self.env)  # saved, so load() without an env still finds the task
 
     def _setup_model(self) -> None:
@@ -195,6 +201,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
                 epoch_length=self.epoch_length,
                 model_retain_epochs=self.model_retain_epochs,
                 rollout_batch_size=self.rollout_batch_size,
+                n_steps=getattr(self, "imagined_n_steps", 1),  # agents saved before the option: one-step rows
                 verbose=self.verbose,
             ),
         ]

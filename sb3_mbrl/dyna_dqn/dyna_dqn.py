@@ -114,6 +114,10 @@ class DynaDQN(ModelBasedMixin, DQN):
         known; True: also where the task's function is known, unless a ``termination_fn`` is given)
     :param termination_pos_weight: weight of terminal rows in the learned termination head's cross-entropy
         (terminations are rare: above 1 it misses fewer of them, at the price of more false ones)
+    :param imagined_n_steps: n-step returns inside the imagined rollouts, under the current policy (model-based
+        value expansion, https://arxiv.org/abs/1803.00101): each imagined row carries the discounted reward sum of
+        up to n imagined steps and bootstraps with ``gamma ** n`` (SB3's ``discounts`` field); 1: one-step rows.
+        Useful only with rollouts longer than one step (``rollout_schedule``)
     :param verbose: Verbosity level: 0 for no output, 1 for info messages (model fits), 2 for debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.
@@ -174,6 +178,7 @@ class DynaDQN(ModelBasedMixin, DQN):
         reward_fn: RewardFn | None = None,
         learn_termination: bool | None = None,
         termination_pos_weight: float = 5.0,
+        imagined_n_steps: int = 1,
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
@@ -208,6 +213,7 @@ class DynaDQN(ModelBasedMixin, DQN):
             real_ratio=real_ratio, rollout_batch_size=rollout_batch_size, termination_fn=termination_fn,
             reward_fn=reward_fn, learn_termination=learn_termination, model_max_steps=model_max_steps,
             termination_pos_weight=termination_pos_weight,
+            imagined_n_steps=imagined_n_steps,
         )
         if _init_setup_model:
             self._setup_model()

@@ -92,6 +92,10 @@ class MBPO(ModelBasedMixin, SAC):
     :param reward_fn: ``f(obs, action, next_obs) -> float tensor`` to use instead of the learned reward
     :param learn_termination: learn a termination classifier and use it (None: iff no termination function is
         known; True: also where the task's function is known, unless a ``termination_fn`` is given)
+    :param imagined_n_steps: n-step returns inside the imagined rollouts, under the current policy (model-based
+        value expansion, https://arxiv.org/abs/1803.00101): each imagined row carries the discounted reward sum of
+        up to n imagined steps and bootstraps with ``gamma ** n`` (SB3's ``discounts`` field); 1: one-step rows.
+        Useful only with rollouts longer than one step (``rollout_schedule``)
     :param verbose: Verbosity level: 0 no output, 1 info messages (model fits), 2 debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.
@@ -152,6 +156,7 @@ class MBPO(ModelBasedMixin, SAC):
         termination_fn: TerminationFn | None = None,
         reward_fn: RewardFn | None = None,
         learn_termination: bool | None = None,
+        imagined_n_steps: int = 1,
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
@@ -216,6 +221,7 @@ class MBPO(ModelBasedMixin, SAC):
             termination_fn=termination_fn,
             reward_fn=reward_fn,
             learn_termination=learn_termination,
+            imagined_n_steps=imagined_n_steps,
         )
         if _init_setup_model:
             self._setup_model()
