@@ -30,8 +30,10 @@ class DynaDQN(ModelBasedMixin, DQN):
     An ensemble dynamics model over one-hot actions, with reward and termination heads, is fitted on the real
     replay buffer every ``model_train_freq`` env steps; after each fit, ``rollouts_per_step`` times the steps
     since the last fit short rollouts (length from ``rollout_schedule``) are branched from real start states
-    under the current epsilon-greedy policy and stored in the replay buffer's imagined pool; DQN then trains on
-    batches of ``real_ratio`` real and ``1 - real_ratio`` imagined transitions. This is Dyna's planning step
+    under the current epsilon-greedy policy and stored in the replay buffer's imagined pool, each imagined step as
+    an ``imagined_n_steps``-step return under that policy (model-based value expansion,
+    https://arxiv.org/abs/1803.00101); DQN then trains on batches of ``real_ratio`` real (one-step) and
+    ``1 - real_ratio`` imagined transitions, each bootstrapping with its own discount. This is Dyna's planning step
     done with DQN's own update: DQN's ``train()`` is untouched. The work happens in the shared blocks
     :class:`~sb3_mbrl.common.callbacks.ModelLearningCallback`, :class:`~sb3_mbrl.common.callbacks.ImaginationCallback`
     and :class:`~sb3_mbrl.common.buffers.ModelAugmentedReplayBuffer`, wired as for MBPO by
@@ -47,9 +49,11 @@ class DynaDQN(ModelBasedMixin, DQN):
     ``net_arch=[256, 256]``) except ``gradient_steps=256``: the zoo's 128 updates plus as many planning updates, so
     that with ``real_ratio=0.5`` each rollout replays as many real rows as the zoo's DQN. The model part is small
     (5 members / 3 elites of two hidden layers of 64), refitted every 1,000 env steps for at most 1,000 gradient
-    steps (early stopping otherwise), 20 one-step rollouts per env step, one epoch (1,000 env steps) of imagined
-    data kept, and, where the termination is learned, a head whose terminal rows weigh 5 (a missed imagined
-    termination teaches the agent that falling is harmless, a false one only makes it more careful).
+    steps (early stopping otherwise), 20 rollouts of 5 steps per env step whose rows carry 5-step returns (on
+    CartPole-v1 this is what makes the imagined data worth more than the same number of real-data updates: one-step
+    rows did not, see ``benchmarks/README.md``), one epoch (1,000 env steps) of imagined data kept, and, where the
+    termination is learned, a head whose terminal rows weigh 5 (a missed imagined termination teaches the agent
+    that falling is harmless, a false one only makes it more careful).
     ``exploration_fraction`` is a fraction of the ``total_timesteps`` of ``learn()`` (the zoo trains CartPole for
     50k steps).
 
@@ -169,7 +173,7 @@ class DynaDQN(ModelBasedMixin, DQN):
         model_max_time_s: float | None = None,
         model_train_freq: int = 1000,
         rollouts_per_step: int = 20,
-        rollout_schedule: Sequence[float] = (0, 1, 1, 1),
+        rollout_schedule: Sequence[float] = (0, 1, 5, 5),
         epoch_length: int = 1000,
         model_retain_epochs: int = 1,
         real_ratio: float = 0.5,
@@ -178,7 +182,7 @@ class DynaDQN(ModelBasedMixin, DQN):
         reward_fn: RewardFn | None = None,
         learn_termination: bool | None = None,
         termination_pos_weight: float = 5.0,
-        imagined_n_steps: int = 1,
+        imagined_n_steps: int = 5,
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
