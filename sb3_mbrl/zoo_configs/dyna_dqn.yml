@@ -1,10 +1,10 @@
 # DynaDQN (DQN trained on real and model-imagined transitions, MBPO-style branched rollouts) in rl-zoo3's format.
-# Written against the planned DynaDQN API (sb3_mbrl.DynaDQN); `sb3-mbrl train --algo dyna_dqn` becomes available
-# when the class is merged. The DQN part is rl-zoo3's tuned DQN entry for each task (rl_zoo3/hyperparams/dqn.yml)
-# so that the curves compare with `sb3-mbrl train --algo dqn`; the model part is an untuned starting point.
-# Results: pending.
+# The DQN part is rl-zoo3's tuned DQN entry for each task (rl_zoo3/hyperparams/dqn.yml), so that the curves compare
+# with `sb3-mbrl train --algo dqn`; CartPole-v1's model part is the benchmarked one, Acrobot-v1's an untuned start.
 
 CartPole-v1:
+  # benchmarks/dyna_dqn_cartpole.py's settings (DynaDQN's defaults): the zoo's DQN but 256 updates per 256 steps,
+  # half of each batch imagined, 5-step rollouts with 5-step imagined returns (results: benchmarks/README.md)
   n_timesteps: !!float 5e4
   policy: 'MlpPolicy'
   learning_rate: !!float 2.3e-3
@@ -14,17 +14,18 @@ CartPole-v1:
   gamma: 0.99
   target_update_interval: 10
   train_freq: 256
-  gradient_steps: 128
+  gradient_steps: 256
   exploration_fraction: 0.16
   exploration_final_eps: 0.04
   policy_kwargs: "dict(net_arch=[256, 256])"
   ensemble_size: 5
   n_elites: 3
-  model_hidden_sizes: [200, 200]
-  model_train_freq: 256
-  model_max_epochs: 10
+  model_hidden_sizes: [64, 64]
+  model_train_freq: 1000
+  model_max_steps: 1000
   rollouts_per_step: 20
-  rollout_schedule: [0, 1, 1, 1]
+  rollout_schedule: [0, 1, 5, 5]
+  imagined_n_steps: 5
   real_ratio: 0.5
 
 Acrobot-v1:
