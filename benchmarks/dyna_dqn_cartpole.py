@@ -116,6 +116,8 @@ def steps_to_solve(records: list[dict[str, float]], key: str = "timesteps") -> i
 
 def median_steps(values: list[int | None]) -> float | None:
     """Median with unsolved runs counted as infinite (None if the median itself is unsolved)."""
+    if not values:
+        return None
     x = np.array([np.inf if v is None else v for v in values], dtype=float)
     med = float(np.median(x))
     return None if not np.isfinite(med) else med
