@@ -282,3 +282,30 @@ def test_mbpo_imagined_n_steps_reach_sac_batches():
     assert buffer.sample(32).discounts is not None
     with pytest.raises(ValueError, match="imagined_n_steps"):
         MBPO("MlpPolicy", "Pendulum-v1", imagined_n_steps=0, **TINY)
+
+
+def test_dqn_targets_use_the_imagined_discounts():
+    """The seam itself: SB3's DQN bootstraps each imagined row with that row's discount."""
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.logger import configure
+
+    obs = np.random.default_rng(0).normal(size=(256, 4)).astype(np.float32)
+
+    def learned_q(discount: float) -> float:
+        agent = DQN("MlpPolicy", gym.make("CartPole-v1"), seed=0, learning_starts=0, learning_rate=3e-3,
+                    policy_kwargs=dict(net_arch=[32]), replay_buffer_class=ModelAugmentedReplayBuffer,
+                    replay_buffer_kwargs=dict(real_ratio=0.0, gamma=0.99), device="cpu")
+        agent.set_logger(configure(None, [""]))
+        with th.no_grad():  # the target network (never updated inside train()) values every next state at ~10
+            agent.q_net_target.q_net[-1].weight.zero_()
+            agent.q_net_target.q_net[-1].bias.fill_(10.0)
+        for row in obs[:8]:  # a few real rows (never sampled at real_ratio 0)
+            agent.replay_buffer.add(row[None], row[None], np.zeros((1, 1)), np.zeros(1), np.zeros(1), [{}])
+        agent.replay_buffer.add_imagined(obs, np.zeros((256, 1), np.float32), obs, np.full(256, 2.0, np.float32),
+                                         np.zeros(256, np.float32), discounts=np.full(256, discount, np.float32))
+        agent.train(gradient_steps=600, batch_size=64)
+        with th.no_grad():
+            return float(agent.q_net(th.as_tensor(obs))[:, 0].mean())
+
+    assert abs(learned_q(0.0) - 2.0) < 0.3  # target 2 + 0 * 10
+    assert abs(learned_q(0.5) - 7.0) < 0.5  # target 2 + 0.5 * 10 (with the buffer's gamma it would be 11.9)
