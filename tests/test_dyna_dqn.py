@@ -280,8 +280,8 @@ def test_bad_spaces_raise(env_id, match):
 def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="ModelAugmentedReplayBuffer"):
         DynaDQN("MlpPolicy", "CartPole-v1", replay_buffer_class=ReplayBuffer)
-    with pytest.raises(ValueError, match="n_steps=1"):
-        DynaDQN("MlpPolicy", "CartPole-v1", n_steps=3)
+    with pytest.raises(ValueError, match="n_steps must be an integer >= 1"):
+        DynaDQN("MlpPolicy", "CartPole-v1", n_steps=0)
     with pytest.raises(ValueError, match="optimize_memory_usage"):
         DynaDQN("MlpPolicy", "CartPole-v1", optimize_memory_usage=True)
     with pytest.raises(ValueError, match="real_ratio"):
@@ -369,3 +369,27 @@ def test_imagined_n_step_returns_saved_and_continued(tmp_path):
     assert loaded.imagined_n_steps == 2
     loaded.learn(200, reset_num_timesteps=False)
     assert np.isclose(loaded.replay_buffer.imagined.discounts[: loaded.replay_buffer.imagined_size], gamma**2).any()
+
+
+def test_real_n_step_rows_mixed_with_imagined_rows(recwarn, tmp_path):
+    agent = tiny(n_steps=3, imagined_n_steps=2)
+    assert not [w for w in recwarn if "is ignored because a custom" in str(w.message)]  # SB3's warning is moot here
+    buffer = agent.replay_buffer
+    assert buffer.n_steps == 3 and buffer.gamma == agent.gamma
+    agent.learn(400)
+    assert buffer.imagined_size > 0
+    batch = buffer.sample(200)
+    gamma = agent.gamma
+    n_real = int(round(TINY["real_ratio"] * 200))
+    real, imagined = batch.discounts[:n_real].flatten(), batch.discounts[n_real:].flatten()
+    # real rows: SB3's n-step discounts (gamma ** m, m <= 3 up to the episode's end)
+    assert np.isclose(real.numpy(), gamma**3).any()
+    assert all(min(abs(float(d) - gamma**m) for m in (1, 2, 3)) < 1e-5 for d in real)
+    assert all(min(abs(float(d) - gamma**m) for m in (1, 2)) < 1e-5 for d in imagined)
+    # the model is still fitted on one-step real transitions
+    data = buffer.real_transitions()
+    assert np.allclose(data["rewards"], 1.0)  # CartPole's one-step reward, not a 3-step sum
+    # saved and loaded with its n-step buffer settings
+    agent.save(tmp_path / "agent.zip")
+    loaded = DynaDQN.load(tmp_path / "agent.zip", env=gym.make("CartPole-v1"), device="cpu")
+    assert loaded.n_steps == 3 and loaded.replay_buffer.n_steps == 3

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
@@ -128,9 +128,12 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
     :param handle_timeout_termination: do not treat time-limit truncations as terminations
     :param real_ratio: fraction of real transitions in each sampled batch (MBPO: 0.05)
     :param model_buffer_size: initial capacity of the imagined pool (the imagination callback resizes it)
-    :param gamma: the algorithm's discount factor; needed only once imagined n-step rows (with their own
-        bootstrap discount) are stored: batches then carry SB3's ``discounts`` field, ``gamma`` for one-step rows
-        (the imagination callback sets it from the algorithm)
+    :param gamma: the algorithm's discount factor; needed with ``n_steps > 1`` and once imagined n-step rows
+        (with their own bootstrap discount) are stored: batches then carry SB3's ``discounts`` field, ``gamma``
+        for one-step rows (the imagination callback sets it from the algorithm)
+    :param n_steps: n-step returns over the *real* rows, computed at sampling time exactly as SB3's
+        :class:`~stable_baselines3.common.buffers.NStepReplayBuffer` does (its ``_get_samples``); 1: one-step real
+        rows. The dynamics model is always fitted on one-step real transitions.
     """
 
     def __init__(
@@ -145,6 +148,7 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
         real_ratio: float = 0.05,
         model_buffer_size: int = 100_000,
         gamma: float | None = None,
+        n_steps: int = 1,
     ) -> None:
         if optimize_memory_usage:
             raise ValueError(
@@ -157,8 +161,13 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
             buffer_size, observation_space, action_space, device, n_envs=n_envs,
             optimize_memory_usage=False, handle_timeout_termination=handle_timeout_termination,
         )
+        if int(n_steps) != n_steps or n_steps < 1:
+            raise ValueError(f"n_steps must be an integer >= 1, got {n_steps}")
+        if n_steps > 1 and gamma is None:
+            raise ValueError("n-step real rows (n_steps > 1) need the discount factor: pass gamma=...")
         self.real_ratio = real_ratio
         self.gamma = gamma
+        self.n_steps = int(n_steps)
         self._n_step_imagined = False  # set once a row with its own discount is stored
         self.imagined = ImaginedTransitions(
             model_buffer_size, self.obs_shape, self.action_dim, observation_space.dtype, self.actions.dtype
@@ -168,6 +177,7 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
         self.__dict__.update(state)
         self.__dict__.setdefault("gamma", None)  # buffers pickled before n-step imagined rows existed
         self.__dict__.setdefault("_n_step_imagined", False)
+        self.__dict__.setdefault("n_steps", 1)
 
     # ----------------------------------------------------------------- real data for the model
 
@@ -231,6 +241,16 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
     def imagined_size(self) -> int:
         return self.imagined.size
 
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        if self.n_steps > 1:  # SB3's n-step returns over the real rows (with their ``discounts``)
+            return NStepReplayBuffer._get_samples(self, batch_inds, env)  # type: ignore[arg-type]
+        return super()._get_samples(batch_inds, env)
+
+    @property
+    def _with_discounts(self) -> bool:
+        """Whether batches carry per-row discounts (n-step real or imagined rows exist)."""
+        return self.n_steps > 1 or self._n_step_imagined
+
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         n_imagined = batch_size - int(round(self.real_ratio * batch_size)) if self.imagined.size > 0 else 0
         n_real = batch_size - n_imagined
@@ -239,13 +259,13 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
         parts = []
         if n_real > 0:
             real = super().sample(n_real, env=env)
-            if self._n_step_imagined:  # one-step real rows bootstrap with gamma
+            if self._with_discounts and real.discounts is None:  # one-step real rows bootstrap with gamma
                 real = real._replace(discounts=th.full_like(real.rewards, float(self.gamma)))  # type: ignore[arg-type]
             parts.append(real)
         parts.append(self._sample_imagined(n_imagined, env))
         if len(parts) == 1:
             return parts[0]
-        fields = 6 if self._n_step_imagined else 5
+        fields = 6 if self._with_discounts else 5
         return ReplayBufferSamples(*(th.cat([p[i] for p in parts], dim=0) for i in range(fields)))
 
     def _sample_imagined(self, n: int, env: VecNormalize | None) -> ReplayBufferSamples:
@@ -258,7 +278,7 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
             im.dones[idx].reshape(-1, 1),
             self._normalize_reward(im.rewards[idx].reshape(-1, 1), env),
         )
-        if not self._n_step_imagined:
+        if not self._with_discounts:
             return ReplayBufferSamples(*tuple(map(self.to_torch, data)))
         discounts = im.discounts[idx].reshape(-1, 1)
         discounts = np.where(np.isnan(discounts), np.float32(self.gamma), discounts)  # type: ignore[arg-type]

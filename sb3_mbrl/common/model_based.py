@@ -11,6 +11,7 @@ replay buffer, attached to an SB3 off-policy algorithm without touching its ``tr
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -51,8 +52,10 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         replay_buffer_kwargs: dict[str, Any] | None,
         n_steps: int,
         real_ratio: float,
+        gamma: float = 0.99,
     ) -> tuple[type[ReplayBuffer], dict[str, Any]]:
-        """Check the host's buffer arguments and return the buffer class and kwargs (with ``real_ratio``)."""
+        """Check the host's buffer arguments and return the buffer class and kwargs (with ``real_ratio``, and
+        ``n_steps``/``gamma`` for n-step real rows)."""
         if replay_buffer_class is None:
             replay_buffer_class = ModelAugmentedReplayBuffer
         if not issubclass(replay_buffer_class, ModelAugmentedReplayBuffer):
@@ -60,10 +63,13 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
                 f"{cls.__name__} needs a replay buffer that holds imagined data: replay_buffer_class must subclass "
                 f"ModelAugmentedReplayBuffer, got {replay_buffer_class.__name__}."
             )
-        if n_steps != 1:
-            raise ValueError(f"{cls.__name__} does not support n-step returns: use n_steps=1")
+        if int(n_steps) != n_steps or n_steps < 1:
+            raise ValueError(f"{cls.__name__}: n_steps must be an integer >= 1, got {n_steps}")
         replay_buffer_kwargs = dict(replay_buffer_kwargs or {})
         replay_buffer_kwargs.setdefault("real_ratio", real_ratio)
+        if n_steps > 1:  # n-step real rows, computed by our buffer as SB3's NStepReplayBuffer does
+            replay_buffer_kwargs["n_steps"] = int(n_steps)
+            replay_buffer_kwargs.setdefault("gamma", gamma)
         return replay_buffer_class, replay_buffer_kwargs
 
     def _init_model_based(
@@ -133,7 +139,10 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
     def _setup_model(self) -> None:
         # fused Adam for the agent's networks where available: the same steps, less time per update
         self.policy_kwargs = with_fused_adam(self.policy_kwargs, self.device)
-        super()._setup_model()  # type: ignore[misc]
+        with warnings.catch_warnings():
+            # SB3 warns that n_steps > 1 is ignored with a custom buffer class: ours gets n_steps in its kwargs
+            warnings.filterwarnings("ignore", message=r"`n_steps=\d+` is ignored because a custom")
+            super()._setup_model()  # type: ignore[misc]
         fn, learn_termination, source = resolve_termination(
             self.env, self._task_key, self.termination_fn, self.learn_termination
         )

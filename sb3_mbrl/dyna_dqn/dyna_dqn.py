@@ -76,7 +76,9 @@ class DynaDQN(ModelBasedMixin, DQN):
         (default: that class)
     :param replay_buffer_kwargs: Keyword arguments to pass to the replay buffer on creation
     :param optimize_memory_usage: not supported (must be False: the model is fitted on explicit next observations)
-    :param n_steps: must be 1 (n-step returns are not mixed with imagined data)
+    :param n_steps: n-step returns over the real rows (SB3's ``NStepReplayBuffer`` computation, done by
+        :class:`~sb3_mbrl.common.buffers.ModelAugmentedReplayBuffer`); 1: one-step real rows. Imagined rows have
+        their own ``imagined_n_steps``
     :param target_update_interval: update the target network every ``target_update_interval`` environment steps.
     :param exploration_fraction: fraction of entire training period over which the exploration rate is reduced
     :param exploration_initial_eps: initial value of random action probability
@@ -195,7 +197,7 @@ class DynaDQN(ModelBasedMixin, DQN):
         if policy_kwargs is None:
             policy_kwargs = dict(net_arch=[256, 256])
         replay_buffer_class, replay_buffer_kwargs = self._model_based_buffer_args(
-            replay_buffer_class, replay_buffer_kwargs, n_steps, real_ratio
+            replay_buffer_class, replay_buffer_kwargs, n_steps, real_ratio, gamma
         )
         super().__init__(
             policy, env, learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,

@@ -55,7 +55,9 @@ class MBPO(ModelBasedMixin, SAC):
     :param replay_buffer_class: a subclass of :class:`ModelAugmentedReplayBuffer` (default: that class)
     :param replay_buffer_kwargs: keyword arguments of the replay buffer
     :param optimize_memory_usage: not supported (must be False)
-    :param n_steps: must be 1 (n-step returns are not mixed with imagined data)
+    :param n_steps: n-step returns over the real rows (SB3's ``NStepReplayBuffer`` computation, done by
+        :class:`~sb3_mbrl.common.buffers.ModelAugmentedReplayBuffer`); 1: one-step real rows. Imagined rows have
+        their own ``imagined_n_steps``
     :param ent_coef: Entropy regularization coefficient ("auto" to learn it)
     :param target_update_interval: update the target network every ``target_update_interval`` gradient steps
     :param target_entropy: target entropy when learning ``ent_coef`` ("auto": -dim(A))
@@ -167,7 +169,7 @@ class MBPO(ModelBasedMixin, SAC):
             env = maybe_make_env(env, verbose)
             check_model_based_spaces(env.observation_space, env.action_space, "MBPO", kind="continuous")
         replay_buffer_class, replay_buffer_kwargs = self._model_based_buffer_args(
-            replay_buffer_class, replay_buffer_kwargs, n_steps, real_ratio
+            replay_buffer_class, replay_buffer_kwargs, n_steps, real_ratio, gamma
         )
         super().__init__(
             policy,
