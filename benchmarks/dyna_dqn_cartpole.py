@@ -10,6 +10,8 @@ Methods (all with the rl-zoo's CartPole-v1 DQN hyperparameters, read from rl_zoo
 - ``dqn_matched``: SB3 DQN with exactly DynaDQN's DQN settings (same ``train_freq``, ``gradient_steps`` and batch
   size, hence the same number of gradient updates on batches of the same size) and no model: the "same number of
   gradient updates" comparison, which isolates what the imagined data brings;
+- ``dqn_nstep`` (not in the default set): the zoo's DQN with SB3's n-step returns, n = DynaDQN's
+  ``imagined_n_steps``;
 - ``dqn_matched_nstep`` (not in the default set): ``dqn_matched`` with SB3's n-step returns over the real replay
   buffer, n = DynaDQN's ``imagined_n_steps``: the model-free counterpart of imagined n-step returns.
 
@@ -148,6 +150,9 @@ def make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[st
         return DQN(zoo["policy"], env, seed=seed, device="cpu", **params)
     if method == "dqn_matched":  # DQN with exactly DynaDQN's DQN settings (same updates per step), no model
         return DQN(zoo["policy"], env, seed=seed, device="cpu", **{**params, **dqn_side(dyna_kwargs)})
+    if method == "dqn_nstep":  # the zoo's DQN with n-step returns over real replay data
+        n = dyna_dqn_setting("imagined_n_steps", dyna_kwargs)
+        return DQN(zoo["policy"], env, seed=seed, device="cpu", **{**params, "n_steps": n})
     if method == "dqn_matched_nstep":  # the same, with n-step returns over real replay data
         n = dyna_dqn_setting("imagined_n_steps", dyna_kwargs)
         return DQN(zoo["policy"], env, seed=seed, device="cpu", **{**params, **dqn_side(dyna_kwargs), "n_steps": n})
@@ -192,7 +197,7 @@ def summarise(results: dict[str, Any]) -> None:
             wall_s=[round(r["wall_s"], 1) for r in runs],
         )
     dyna = summary.get("dyna_dqn", {}).get("median_steps_to_solve")
-    for base in ("dqn", "dqn_matched", "dqn_matched_nstep"):
+    for base in ("dqn", "dqn_matched", "dqn_nstep", "dqn_matched_nstep"):
         ref = summary.get(base, {}).get("median_steps_to_solve")
         if dyna is not None and ref is not None:
             summary[f"dyna_dqn_over_{base}_median_steps"] = dyna / ref
@@ -205,12 +210,14 @@ def plot(results: dict[str, Any], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colors = {"dqn": "tab:blue", "dqn_matched": "tab:green", "dyna_dqn": "tab:red", "dqn_matched_nstep": "tab:olive"}
+    colors = {"dqn": "tab:blue", "dqn_matched": "tab:green", "dyna_dqn": "tab:red", "dqn_matched_nstep": "tab:olive",
+              "dqn_nstep": "tab:cyan"}
     labels = {
         "dqn": "DQN (rl-zoo)",
         "dqn_matched": "DQN, DynaDQN's gradient steps",
         "dyna_dqn": "DynaDQN",
         "dqn_matched_nstep": "DQN, DynaDQN's gradient steps, real n-step returns",
+        "dqn_nstep": "DQN (rl-zoo), real n-step returns",
     }
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
     for method in results["settings"]["methods"]:

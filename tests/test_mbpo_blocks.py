@@ -309,3 +309,19 @@ def test_dqn_targets_use_the_imagined_discounts():
 
     assert abs(learned_q(0.0) - 2.0) < 0.3  # target 2 + 0 * 10
     assert abs(learned_q(0.5) - 7.0) < 0.5  # target 2 + 0.5 * 10 (with the buffer's gamma it would be 11.9)
+
+
+def test_mbpo_real_n_step_rows_reach_sac_batches():
+    model = MBPO("MlpPolicy", "Pendulum-v1", seed=0, n_steps=3, **TINY)
+    assert model.replay_buffer.n_steps == 3
+    model.learn(150)
+    assert model.replay_buffer.imagined_size > 0 and model._n_updates > 0
+    batch = model.replay_buffer.sample(200)
+    n_real = int(round(model.real_ratio * 200))
+    real = batch.discounts[:n_real].numpy()
+    # Pendulum never terminates: 3-step rows, but for the newest two rows (SB3 cuts n-step sums at the buffer's end)
+    assert np.isclose(real, model.gamma**3).mean() > 0.9
+    assert all(min(abs(d - model.gamma**m) for m in (1, 2, 3)) < 1e-5 for d in real.flatten())
+    assert np.allclose(batch.discounts[n_real:].numpy(), model.gamma)  # one-step imagined rows
+    with pytest.raises(ValueError, match="gamma"):
+        ModelAugmentedReplayBuffer(100, OBS, ACT, device="cpu", n_steps=3)
