@@ -104,13 +104,13 @@ def first_at(curve: list, threshold: float) -> int | None:
     return None
 
 
-def report(env_id: str, threshold: float | None, floor: float | None, command: str) -> None:
+def report(env_id: str, threshold: float | None, floor: float | None, command: str, tag: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    folder = RESULTS / "mbpo" / env_id
+    folder = RESULTS / "mbpo" / (env_id + (f"-{tag}" if tag else ""))
     runs = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
     summary: dict = {"benchmark": "mbpo_vs_sac", "env": env_id, "command": command, "threshold": threshold,
                      "floor": floor, "date": datetime.datetime.now().isoformat(timespec="seconds"), "algos": {}}
@@ -153,8 +153,9 @@ def report(env_id: str, threshold: float | None, floor: float | None, command: s
     ax.set_title(f"{env_id}: MBPO vs SAC")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(RESULTS / f"mbpo_{env_id}.png", dpi=100)
-    (RESULTS / f"mbpo_{env_id}.json").write_text(json.dumps(summary, indent=1))
+    name = env_id + (f"-{tag}" if tag else "")
+    fig.savefig(RESULTS / f"mbpo_{name}.png", dpi=100)
+    (RESULTS / f"mbpo_{name}.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps({a: {k: v for k, v in s.items() if k != "median_curve"} for a, s in summary["algos"].items()},
                      indent=1))
 
@@ -168,6 +169,7 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=500)
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--override", default="{}", help="JSON dict of hyperparameter overrides (both algos)")
+    parser.add_argument("--tag", default="", help="variant name: results go to results/mbpo/<env>-<tag>/")
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--threshold", type=float, default=None)
     parser.add_argument("--floor", type=float, default=None)
@@ -175,9 +177,9 @@ def main() -> None:
     args = parser.parse_args()
     command = "OMP_NUM_THREADS=1 python benchmarks/mbpo_benchmark.py " + " ".join(sys.argv[1:])
     if args.report:
-        report(args.env, args.threshold, args.floor, command)
+        report(args.env, args.threshold, args.floor, command, args.tag)
         return
-    folder = RESULTS / "mbpo" / args.env
+    folder = RESULTS / "mbpo" / (args.env + (f"-{args.tag}" if args.tag else ""))
     folder.mkdir(parents=True, exist_ok=True)
     if args._run:
         algo, seed = args._run[0], int(args._run[1])
@@ -192,7 +194,7 @@ def main() -> None:
             running = [p for p in running if p.poll() is None]
             time.sleep(1)
         cmd = [sys.executable, __file__, "--env", args.env, "--steps", str(args.steps), "--eval-every",
-               str(args.eval_every), "--override", args.override, "--_run", algo, str(seed)]
+               str(args.eval_every), "--override", args.override, "--tag", args.tag, "--_run", algo, str(seed)]
         running.append(subprocess.Popen(cmd, env=env))
     for p in running:
         p.wait()
