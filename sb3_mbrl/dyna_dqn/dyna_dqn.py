@@ -123,7 +123,10 @@ class DynaDQN(ModelBasedMixin, DQN):
     :param imagined_n_steps: n-step returns inside the imagined rollouts, under the current policy (model-based
         value expansion, https://arxiv.org/abs/1803.00101): each imagined row carries the discounted reward sum of
         up to n imagined steps and bootstraps with ``gamma ** n`` (SB3's ``discounts`` field); 1: one-step rows.
-        Useful only with rollouts longer than one step (``rollout_schedule``)
+        Useful only with rollouts longer than one step (``rollout_schedule``). Multi-step rows compound the
+        model's termination errors: on CartPole with the learned termination head instead of the known function,
+        5-step rows solved neither of two seeds in 50k steps, one-step rows (``rollout_schedule=(0, 1, 1, 1)``,
+        ``imagined_n_steps=1``) 4 of 5; prefer those where no termination function is known
     :param verbose: Verbosity level: 0 for no output, 1 for info messages (model fits), 2 for debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.
