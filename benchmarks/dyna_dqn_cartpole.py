@@ -126,10 +126,16 @@ def median_steps(values: list[int | None]) -> float | None:
 
 
 def dyna_dqn_setting(name: str, dyna_kwargs: dict[str, Any]) -> Any:
-    """A DynaDQN hyperparameter as the benchmark uses it: the override, else DynaDQN's default."""
+    """A DynaDQN hyperparameter as the benchmark uses it: the override, else DynaDQN's default (resolved as DynaDQN
+    resolves it on CartPole-v1 where the default is None, e.g. ``rollout_schedule``)."""
     if name in dyna_kwargs:
         return dyna_kwargs[name]
-    return inspect.signature(DynaDQN.__init__).parameters[name].default
+    default = inspect.signature(DynaDQN.__init__).parameters[name].default
+    if default is None and name in ("rollout_schedule", "imagined_n_steps"):
+        agent = DynaDQN("MlpPolicy", ENV_ID, device="cpu", **{k: v for k, v in dyna_kwargs.items() if k not in DQN_ARGS})
+        value = getattr(agent, name)
+        return list(value) if isinstance(value, tuple) else value
+    return default
 
 
 # DQN-side settings where DynaDQN departs from the zoo (its defaults): the rest of its DQN part is the zoo's.

@@ -393,3 +393,17 @@ def test_real_n_step_rows_mixed_with_imagined_rows(recwarn, tmp_path):
     agent.save(tmp_path / "agent.zip")
     loaded = DynaDQN.load(tmp_path / "agent.zip", env=gym.make("CartPole-v1"), device="cpu")
     assert loaded.n_steps == 3 and loaded.replay_buffer.n_steps == 3
+
+
+def test_imagination_defaults_follow_the_termination_source(tmp_path):
+    known = DynaDQN("MlpPolicy", "CartPole-v1", device="cpu")
+    assert known.termination_source.startswith("the known termination function")
+    assert known.rollout_schedule == (0, 1, 5, 5) and known.imagined_n_steps == 5
+    learned = DynaDQN("MlpPolicy", "CartPole-v1", learn_termination=True, device="cpu")
+    assert learned.rollout_schedule == (0, 1, 1, 1) and learned.imagined_n_steps == 1
+    explicit = DynaDQN("MlpPolicy", "CartPole-v1", learn_termination=True, rollout_schedule=(0, 1, 3, 3),
+                       imagined_n_steps=3, device="cpu")
+    assert explicit.rollout_schedule == (0, 1, 3, 3) and explicit.imagined_n_steps == 3
+    learned.save(tmp_path / "learned.zip")  # saved resolved
+    loaded = DynaDQN.load(tmp_path / "learned.zip", device="cpu")
+    assert tuple(loaded.rollout_schedule) == (0, 1, 1, 1) and loaded.imagined_n_steps == 1

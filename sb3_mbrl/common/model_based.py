@@ -87,7 +87,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         model_max_time_s: float | None,
         model_train_freq: int,
         rollouts_per_step: int,
-        rollout_schedule: Sequence[float],
+        rollout_schedule: Sequence[float] | None,
         epoch_length: int,
         model_retain_epochs: int,
         real_ratio: float,
@@ -97,7 +97,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         learn_termination: bool | None,
         model_max_steps: int | None = None,
         termination_pos_weight: float = 1.0,
-        imagined_n_steps: int = 1,
+        imagined_n_steps: int | None = 1,
     ) -> None:
         """
         Store the model hyperparameters (after the host's ``__init__``, before ``_setup_model``).
@@ -106,9 +106,10 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         still get many epochs while late fits on a large buffer stay cheap; ``termination_pos_weight`` weighs the
         terminal rows in the learned termination head's loss; ``imagined_n_steps`` makes the imagined rows n-step
         returns under the current policy (:class:`ImaginationCallback`'s ``n_steps``). Their defaults keep MBPO's
-        behaviour.
+        behaviour. ``rollout_schedule=None`` / ``imagined_n_steps=None`` are resolved in ``_setup_model``, once the
+        source of imagined terminations is known, by :meth:`_auto_imagination`.
         """
-        if int(imagined_n_steps) != imagined_n_steps or imagined_n_steps < 1:
+        if imagined_n_steps is not None and (int(imagined_n_steps) != imagined_n_steps or imagined_n_steps < 1):
             raise ValueError(f"imagined_n_steps must be an integer >= 1, got {imagined_n_steps}")
         self.ensemble_size = ensemble_size
         self.n_elites = n_elites
@@ -124,7 +125,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         self.model_max_time_s = model_max_time_s
         self.model_train_freq = model_train_freq
         self.rollouts_per_step = rollouts_per_step
-        self.rollout_schedule = tuple(rollout_schedule)
+        self.rollout_schedule = None if rollout_schedule is None else tuple(rollout_schedule)
         self.epoch_length = epoch_length
         self.model_retain_epochs = model_retain_epochs
         self.real_ratio = real_ratio
@@ -133,7 +134,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         self.reward_fn = reward_fn
         self.learn_termination = learn_termination
         self.termination_pos_weight = termination_pos_weight
-        self.imagined_n_steps = int(imagined_n_steps)
+        self.imagined_n_steps = None if imagined_n_steps is None else int(imagined_n_steps)
         self._task_key = vec_env_task_key(self.env)  # saved, so load() without an env still finds the task
 
     def _setup_model(self) -> None:
@@ -147,6 +148,12 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
             self.env, self._task_key, self.termination_fn, self.learn_termination
         )
         self.learn_termination = learn_termination  # saved resolved, so load() rebuilds the same heads
+        if self.rollout_schedule is None or self.imagined_n_steps is None:  # saved resolved too
+            schedule, n_steps = self._auto_imagination(learned_termination=learn_termination)
+            if self.rollout_schedule is None:
+                self.rollout_schedule = tuple(schedule)
+            if self.imagined_n_steps is None:
+                self.imagined_n_steps = int(n_steps)
         if self.verbose >= 1:
             print(f"{type(self).__name__}: imagined terminations come from {source}")
         self.termination_source = source
@@ -165,6 +172,10 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
             learning_rate=self.model_learning_rate,
             device=self.device,
         )
+
+    def _auto_imagination(self, learned_termination: bool) -> tuple[tuple[float, ...], int]:
+        """``(rollout_schedule, imagined_n_steps)`` for the arguments left to None (MBPO's: one-step rows)."""
+        return (20, 100, 1, 1), 1
 
     def _store_transition(
         self,

@@ -51,7 +51,8 @@ class DynaDQN(ModelBasedMixin, DQN):
     (5 members / 3 elites of two hidden layers of 64), refitted every 1,000 env steps for at most 1,000 gradient
     steps (early stopping otherwise), 20 rollouts of 5 steps per env step whose rows carry 5-step returns (on
     CartPole-v1 this is what makes the imagined data worth more than the same number of real-data updates: one-step
-    rows did not, see ``benchmarks/README.md``), one epoch (1,000 env steps) of imagined data kept, and, where the
+    rows did not, see ``benchmarks/README.md``; one-step rollouts where the termination has to be learned), one epoch
+    (1,000 env steps) of imagined data kept, and, where the
     termination is learned, a head whose terminal rows weigh 5 (a missed imagined termination teaches the agent
     that falling is harmless, a false one only makes it more careful).
     ``exploration_fraction`` is a fraction of the ``total_timesteps`` of ``learn()`` (the zoo trains CartPole for
@@ -106,7 +107,8 @@ class DynaDQN(ModelBasedMixin, DQN):
     :param model_train_freq: env steps between model fits (fits happen at the end of a ``train_freq`` chunk)
     :param rollouts_per_step: imagined rollouts per env step since the last fit (branched after each fit)
     :param rollout_schedule: ``[epoch_min, epoch_max, k_min, k_max]``: rollout length grows linearly from
-        ``k_min`` to ``k_max`` between those epochs
+        ``k_min`` to ``k_max`` between those epochs; None (default): ``(0, 1, 5, 5)`` (5-step rollouts) where
+        imagined terminations come from a function, ``(0, 1, 1, 1)`` where they come from the learned head
     :param epoch_length: env steps per epoch (for the schedule and the imagined-pool size)
     :param model_retain_epochs: epochs of imagined data kept (the pool holds
         ``rollouts_per_step * epoch_length * k * model_retain_epochs`` transitions)
@@ -123,10 +125,10 @@ class DynaDQN(ModelBasedMixin, DQN):
     :param imagined_n_steps: n-step returns inside the imagined rollouts, under the current policy (model-based
         value expansion, https://arxiv.org/abs/1803.00101): each imagined row carries the discounted reward sum of
         up to n imagined steps and bootstraps with ``gamma ** n`` (SB3's ``discounts`` field); 1: one-step rows.
-        Useful only with rollouts longer than one step (``rollout_schedule``). Multi-step rows compound the
-        model's termination errors: on CartPole with the learned termination head instead of the known function,
-        5-step rows solved neither of two seeds in 50k steps, one-step rows (``rollout_schedule=(0, 1, 1, 1)``,
-        ``imagined_n_steps=1``) 4 of 5; prefer those where no termination function is known
+        Useful only with rollouts longer than one step (``rollout_schedule``). None (default): 5 where imagined
+        terminations come from a function (the task's known one or ``termination_fn``), 1 where they come from the
+        learned head: multi-step rows compound the head's errors (on CartPole with the learned head, 5-step rows
+        solved neither of two seeds in 50k steps, one-step rows 4 of 5)
     :param verbose: Verbosity level: 0 for no output, 1 for info messages (model fits), 2 for debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.
@@ -178,7 +180,7 @@ class DynaDQN(ModelBasedMixin, DQN):
         model_max_time_s: float | None = None,
         model_train_freq: int = 1000,
         rollouts_per_step: int = 20,
-        rollout_schedule: Sequence[float] = (0, 1, 5, 5),
+        rollout_schedule: Sequence[float] | None = None,
         epoch_length: int = 1000,
         model_retain_epochs: int = 1,
         real_ratio: float = 0.5,
@@ -187,7 +189,7 @@ class DynaDQN(ModelBasedMixin, DQN):
         reward_fn: RewardFn | None = None,
         learn_termination: bool | None = None,
         termination_pos_weight: float = 5.0,
-        imagined_n_steps: int = 5,
+        imagined_n_steps: int | None = None,
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
@@ -226,6 +228,10 @@ class DynaDQN(ModelBasedMixin, DQN):
         )
         if _init_setup_model:
             self._setup_model()
+
+    def _auto_imagination(self, learned_termination: bool) -> tuple[tuple[float, ...], int]:
+        """5-step rollouts with 5-step returns where terminations are exact, one-step rows where they are learned."""
+        return ((0, 1, 1, 1), 1) if learned_termination else ((0, 1, 5, 5), 5)
 
     def learn(
         self: SelfDynaDQN,
