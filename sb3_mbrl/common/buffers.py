@@ -17,6 +17,8 @@ from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_mbrl.common.utils import check_n_steps
+
 
 class ImaginedTransitions:
     """
@@ -161,13 +163,12 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
             buffer_size, observation_space, action_space, device, n_envs=n_envs,
             optimize_memory_usage=False, handle_timeout_termination=handle_timeout_termination,
         )
-        if int(n_steps) != n_steps or n_steps < 1:
-            raise ValueError(f"n_steps must be an integer >= 1, got {n_steps}")
+        n_steps = check_n_steps(n_steps)
         if n_steps > 1 and gamma is None:
             raise ValueError("n-step real rows (n_steps > 1) need the discount factor: pass gamma=...")
         self.real_ratio = real_ratio
         self.gamma = gamma
-        self.n_steps = int(n_steps)
+        self.n_steps = n_steps
         self._n_step_imagined = False  # set once a row with its own discount is stored
         self.imagined = ImaginedTransitions(
             model_buffer_size, self.obs_shape, self.action_dim, observation_space.dtype, self.actions.dtype

@@ -25,6 +25,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPredictionError
+from sb3_mbrl.common.utils import check_n_steps
 
 
 def rollout_length(schedule: Sequence[float], epoch: float) -> int:
@@ -211,9 +212,7 @@ class ImaginationCallback(BaseCallback):
     ) -> None:
         super().__init__(verbose)
         rollout_length(rollout_schedule, 0)  # validates
-        if int(n_steps) != n_steps or n_steps < 1:
-            raise ValueError(f"n_steps (imagined n-step returns) must be an integer >= 1, got {n_steps}")
-        self.n_steps = int(n_steps)
+        self.n_steps = check_n_steps(n_steps)
         self.rollouts_per_step = rollouts_per_step
         self.rollout_schedule = tuple(rollout_schedule)
         self.epoch_length = epoch_length

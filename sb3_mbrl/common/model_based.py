@@ -28,6 +28,7 @@ from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import (
     BufferActionAdapter,
     check_finite_transition,
+    check_n_steps,
     resolve_termination,
     vec_env_task_key,
     with_fused_adam,
@@ -63,12 +64,11 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
                 f"{cls.__name__} needs a replay buffer that holds imagined data: replay_buffer_class must subclass "
                 f"ModelAugmentedReplayBuffer, got {replay_buffer_class.__name__}."
             )
-        if int(n_steps) != n_steps or n_steps < 1:
-            raise ValueError(f"{cls.__name__}: n_steps must be an integer >= 1, got {n_steps}")
+        n_steps = check_n_steps(n_steps)
         replay_buffer_kwargs = dict(replay_buffer_kwargs or {})
         replay_buffer_kwargs.setdefault("real_ratio", real_ratio)
         if n_steps > 1:  # n-step real rows, computed by our buffer as SB3's NStepReplayBuffer does
-            replay_buffer_kwargs["n_steps"] = int(n_steps)
+            replay_buffer_kwargs["n_steps"] = n_steps
             replay_buffer_kwargs.setdefault("gamma", gamma)
         return replay_buffer_class, replay_buffer_kwargs
 
@@ -109,8 +109,8 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         behaviour. ``rollout_schedule=None`` / ``imagined_n_steps=None`` are resolved in ``_setup_model``, once the
         source of imagined terminations is known, by :meth:`_auto_imagination`.
         """
-        if imagined_n_steps is not None and (int(imagined_n_steps) != imagined_n_steps or imagined_n_steps < 1):
-            raise ValueError(f"imagined_n_steps must be an integer >= 1, got {imagined_n_steps}")
+        if imagined_n_steps is not None:
+            imagined_n_steps = check_n_steps(imagined_n_steps, "imagined_n_steps")
         self.ensemble_size = ensemble_size
         self.n_elites = n_elites
         self.model_hidden_sizes = tuple(model_hidden_sizes)
@@ -134,7 +134,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         self.reward_fn = reward_fn
         self.learn_termination = learn_termination
         self.termination_pos_weight = termination_pos_weight
-        self.imagined_n_steps = None if imagined_n_steps is None else int(imagined_n_steps)
+        self.imagined_n_steps = imagined_n_steps
         self._task_key = vec_env_task_key(self.env)  # saved, so load() without an env still finds the task
 
     def _setup_model(self) -> None:

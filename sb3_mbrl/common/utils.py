@@ -145,6 +145,13 @@ def _check_action_space(space: spaces.Space, algo_name: str, kind: str) -> None:
         )
 
 
+def check_n_steps(value: Any, name: str = "n_steps") -> int:
+    """``value`` as an int if it is an integer >= 1 (a number of steps of an n-step return), else a clear error."""
+    if isinstance(value, bool) or int(value) != value or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
 def check_model_based_spaces(
     observation_space: spaces.Space | None,
     action_space: spaces.Space | None,
