@@ -104,13 +104,18 @@ def first_at(curve: list, threshold: float) -> int | None:
     return None
 
 
+def variant_name(env_id: str, tag: str) -> str:
+    """``<env>`` or, for a tagged variant, ``<env>-<tag>`` (its results folder and summary file name)."""
+    return env_id + (f"-{tag}" if tag else "")
+
+
 def report(env_id: str, threshold: float | None, floor: float | None, command: str, tag: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    folder = RESULTS / "mbpo" / (env_id + (f"-{tag}" if tag else ""))
+    folder = RESULTS / "mbpo" / variant_name(env_id, tag)
     runs = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
     summary: dict = {"benchmark": "mbpo_vs_sac", "env": env_id, "command": command, "threshold": threshold,
                      "floor": floor, "date": datetime.datetime.now().isoformat(timespec="seconds"), "algos": {}}
@@ -153,7 +158,7 @@ def report(env_id: str, threshold: float | None, floor: float | None, command: s
     ax.set_title(f"{env_id}: MBPO vs SAC")
     ax.legend()
     fig.tight_layout()
-    name = env_id + (f"-{tag}" if tag else "")
+    name = variant_name(env_id, tag)
     fig.savefig(RESULTS / f"mbpo_{name}.png", dpi=100)
     (RESULTS / f"mbpo_{name}.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps({a: {k: v for k, v in s.items() if k != "median_curve"} for a, s in summary["algos"].items()},
@@ -179,7 +184,7 @@ def main() -> None:
     if args.report:
         report(args.env, args.threshold, args.floor, command, args.tag)
         return
-    folder = RESULTS / "mbpo" / (args.env + (f"-{args.tag}" if args.tag else ""))
+    folder = RESULTS / "mbpo" / variant_name(args.env, args.tag)
     folder.mkdir(parents=True, exist_ok=True)
     if args._run:
         algo, seed = args._run[0], int(args._run[1])

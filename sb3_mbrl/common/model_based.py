@@ -221,7 +221,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
                 epoch_length=self.epoch_length,
                 model_retain_epochs=self.model_retain_epochs,
                 rollout_batch_size=self.rollout_batch_size,
-                n_steps=getattr(self, "imagined_n_steps", 1),  # agents saved before the option: one-step rows
+                n_steps=self.imagined_n_steps,
                 verbose=self.verbose,
             ),
         ]

@@ -52,9 +52,9 @@ class DynaDQN(ModelBasedMixin, DQN):
     steps (early stopping otherwise), 20 rollouts of 5 steps per env step whose rows carry 5-step returns (on
     CartPole-v1 this is what makes the imagined data worth more than the same number of real-data updates: one-step
     rows did not, see ``benchmarks/README.md``; one-step rollouts where the termination has to be learned), one epoch
-    (1,000 env steps) of imagined data kept, and, where the
-    termination is learned, a head whose terminal rows weigh 5 (a missed imagined termination teaches the agent
-    that falling is harmless, a false one only makes it more careful).
+    (1,000 env steps) of imagined data kept, and, where the termination is learned, a head whose terminal rows weigh
+    5 (a missed imagined termination teaches the agent that falling is harmless, a false one only makes it more
+    careful).
     ``exploration_fraction`` is a fraction of the ``total_timesteps`` of ``learn()`` (the zoo trains CartPole for
     50k steps).
 
