@@ -128,12 +128,15 @@ def median_steps(values: list[int | None]) -> float | None:
 def dyna_dqn_setting(name: str, dyna_kwargs: dict[str, Any]) -> Any:
     """A DynaDQN hyperparameter as the benchmark uses it: the override, else DynaDQN's default (resolved as DynaDQN
     resolves it on CartPole-v1 where the default is None, e.g. ``rollout_schedule``)."""
-    if name in dyna_kwargs:
+    if name in dyna_kwargs and name not in ("model_kwargs", "model_fit_kwargs"):
         return dyna_kwargs[name]
     default = inspect.signature(DynaDQN.__init__).parameters[name].default
-    if default is None and name in ("rollout_schedule", "imagined_n_steps"):
+    if default is None and name in ("rollout_schedule", "imagined_n_steps", "model_kwargs", "model_fit_kwargs"):
+        # resolved by DynaDQN (the model settings: the user's merged over the class defaults)
         agent = DynaDQN("MlpPolicy", ENV_ID, device="cpu", **{k: v for k, v in dyna_kwargs.items() if k not in DQN_ARGS})
         value = getattr(agent, name)
+        if isinstance(value, dict):
+            return {k: list(v) if isinstance(v, tuple) else v for k, v in value.items()}
         return list(value) if isinstance(value, tuple) else value
     return default
 
@@ -324,10 +327,8 @@ def main() -> None:
         dyna_dqn_model_settings={
             k: dyna_dqn_setting(k, args.dyna_kwargs)
             for k in (
-                "ensemble_size", "n_elites", "model_hidden_sizes", "model_learning_rate", "model_batch_size",
-                "model_patience", "model_max_epochs", "model_max_steps", "model_train_freq", "rollouts_per_step",
-                "rollout_schedule", "epoch_length", "model_retain_epochs", "real_ratio", "termination_pos_weight",
-                "imagined_n_steps",
+                "model_kwargs", "model_fit_kwargs", "model_train_freq", "rollouts_per_step", "rollout_schedule",
+                "epoch_length", "model_retain_epochs", "real_ratio", "imagined_n_steps",
             )
         },
     )

@@ -40,9 +40,11 @@ sys.path.insert(0, str(HERE.parent))
 INITIAL = 5000
 OURS_KWARGS = dict(
     learning_starts=INITIAL, epoch_length=250, model_train_freq=250, rollout_schedule=(1, 15, 1, 1),
-    rollouts_per_step=400, gradient_steps=10, real_ratio=0.0, ensemble_size=7, n_elites=5,
-    model_hidden_sizes=(200, 200, 200, 200), model_learning_rate=1e-3, model_weight_decays=[1e-5] * 5,
-    model_batch_size=256, model_holdout_ratio=0.2, model_patience=5, model_retain_epochs=1, batch_size=256,
+    rollouts_per_step=400, gradient_steps=10, real_ratio=0.0,
+    model_kwargs=dict(
+        n_members=7, n_elites=5, hidden_sizes=(200, 200, 200, 200), learning_rate=1e-3, weight_decays=[1e-5] * 5
+    ),
+    model_fit_kwargs=dict(batch_size=256, holdout_ratio=0.2, patience=5), model_retain_epochs=1, batch_size=256,
     learning_rate=3e-4, gamma=0.99, tau=0.005,
 )
 

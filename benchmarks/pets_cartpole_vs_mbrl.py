@@ -38,10 +38,11 @@ RESULTS = BENCHMARKS / "results"
 sys.path.insert(0, str(BENCHMARKS))
 ENV_ID = "sb3_mbrl/CartPoleContinuous-v0"
 CONFIG = dict(
-    ensemble_size=7, n_elites=5, model_hidden_sizes=(200, 200, 200, 200), model_learning_rate=7.5e-4,
-    model_weight_decays=(3e-5,) * 5, model_batch_size=256, model_max_epochs=25, model_patience=25,
-    model_holdout_ratio=0.0, planner="cem", planner_kwargs=dict(population_size=350, iterations=5, elite_fraction=0.1,
-                                                                 alpha=0.1),
+    model_kwargs=dict(
+        n_members=7, n_elites=5, hidden_sizes=(200, 200, 200, 200), learning_rate=7.5e-4, weight_decays=(3e-5,) * 5
+    ),
+    model_fit_kwargs=dict(batch_size=256, max_epochs=25, patience=25, holdout_ratio=0.0), planner="cem",
+    planner_kwargs=dict(population_size=350, iterations=5, elite_fraction=0.1, alpha=0.1),
     horizon=15, n_particles=5, propagation="random", learning_starts=200, model_train_freq=50,
 )
 

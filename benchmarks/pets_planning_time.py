@@ -44,7 +44,7 @@ sys.path.insert(0, str(BENCHMARKS))
 
 ENV_ID = "sb3_mbrl/CartPoleContinuous-v0"
 CONFIG = dict(
-    ensemble_size=7, n_elites=5, model_hidden_sizes=(200, 200, 200, 200), planner="cem",
+    model_kwargs=dict(n_members=7, n_elites=5, hidden_sizes=(200, 200, 200, 200)), planner="cem",
     planner_kwargs=dict(population_size=350, iterations=5, elite_fraction=0.1, alpha=0.1), horizon=15,
     n_particles=20, propagation="fixed",
 )
@@ -94,8 +94,8 @@ def fitted_policy(seed: int, planning_dtype: str | None):
     from sb3_mbrl import PETS
 
     model = PETS("MPCPolicy", ENV_ID, **CONFIG, planning_dtype=planning_dtype, learning_starts=200,
-                 model_learning_rate=7.5e-4, model_batch_size=256, model_max_epochs=25, model_patience=25,
-                 model_holdout_ratio=0.0, seed=seed)
+                 model_kwargs=dict(learning_rate=7.5e-4),
+                 model_fit_kwargs=dict(batch_size=256, max_epochs=25, patience=25, holdout_ratio=0.0), seed=seed)
     model.learn(200)  # 200 random steps, then the first fit (25 epochs, as the peer's trainer)
     th.set_num_threads(1)
     return model
@@ -228,7 +228,7 @@ def main() -> None:
                     peer["cpu_seconds_per_action"]["mean"]] * peer["seconds_per_action"]["n"]
                 runs["mbrl_lib"].append(peer)
     bound = matmul_bound()
-    fl_row = flops_per_row(4 + 1, 2 * 4, CONFIG["model_hidden_sizes"])
+    fl_row = flops_per_row(4 + 1, 2 * 4, CONFIG["model_kwargs"]["hidden_sizes"])
     rows_per_action = 350 * 20 * 15 * 5
     flop_per_action = fl_row * rows_per_action
 

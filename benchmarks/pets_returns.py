@@ -59,8 +59,9 @@ TASKS: dict[str, dict] = {
     "inverted_pendulum": dict(
         env_id="InvertedPendulum-v5", budget=5, threshold=950.0, eval_at=[4, 5], count_random=False,
         kwargs=dict(
-            ensemble_size=5, n_elites=5, model_hidden_sizes=(64, 64), model_batch_size=32, model_max_epochs=300,
-            model_patience=300, planner="cem", planner_kwargs=dict(population_size=100, iterations=3), horizon=20,
+            model_kwargs=dict(n_members=5, n_elites=5, hidden_sizes=(64, 64)),
+            model_fit_kwargs=dict(batch_size=32, max_epochs=300, patience=300), planner="cem",
+            planner_kwargs=dict(population_size=100, iterations=3), horizon=20,
             n_particles=5, propagation="fixed", learning_starts=50, model_train_freq=-1,
         ),
         reward_fn="inverted_pendulum_planning_reward",
@@ -68,18 +69,20 @@ TASKS: dict[str, dict] = {
     "pendulum": dict(
         env_id="Pendulum-v1", budget=15, threshold=-200.0, eval_at=[15],
         kwargs=dict(
-            ensemble_size=5, n_elites=5, model_hidden_sizes=(200, 200), model_batch_size=64, model_max_epochs=100,
-            model_patience=100, planner="cem", planner_kwargs=dict(population_size=200, iterations=3), horizon=25,
+            model_kwargs=dict(n_members=5, n_elites=5, hidden_sizes=(200, 200)),
+            model_fit_kwargs=dict(batch_size=64, max_epochs=100, patience=100), planner="cem",
+            planner_kwargs=dict(population_size=200, iterations=3), horizon=25,
             n_particles=5, propagation="fixed", learning_starts=200, model_train_freq=-1,
         ),
     ),
     "swingup": dict(
         env_id="sb3_mbrl/CartPoleSwingUp-v0", budget=15, threshold=180.0, eval_at=[15],
         kwargs=dict(
-            ensemble_size=5, n_elites=5, model_hidden_sizes=(200, 200, 200), model_batch_size=64, model_max_epochs=100,
-            model_patience=100, planner="icem", planner_kwargs=dict(population_size=200, iterations=3), horizon=25,
+            model_kwargs=dict(n_members=5, n_elites=5, hidden_sizes=(200, 200, 200), obs_preprocess="auto"),
+            model_fit_kwargs=dict(batch_size=64, max_epochs=100, patience=100), planner="icem",
+            planner_kwargs=dict(population_size=200, iterations=3), horizon=25,
             n_particles=5, propagation="fixed", learning_starts=200, model_train_freq=-1,
-            model_obs_preprocess="auto",  # the default: sin/cos of the pole angle (tasks.cartpole_swingup_obs_preprocess)
+            # the default: sin/cos of the pole angle (tasks.cartpole_swingup_obs_preprocess)
         ),
     ),
 }

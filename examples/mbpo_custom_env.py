@@ -79,13 +79,14 @@ def main() -> None:
     th.set_num_threads(1)
     settings = dict(
         learning_starts=500, gradient_steps=5, batch_size=256, learning_rate=1e-3, policy_kwargs=dict(net_arch=[64, 64]),
-        ensemble_size=5, n_elites=3, model_hidden_sizes=(64, 64), model_train_freq=250, model_max_epochs=30,
+        model_kwargs=dict(n_members=5, n_elites=3, hidden_sizes=(64, 64)), model_fit_kwargs=dict(max_epochs=30),
+        model_train_freq=250,
         rollouts_per_step=50, rollout_schedule=(1, 1, 1, 1), real_ratio=0.1,
     )
     n_timesteps = 4000
     if QUICK:
-        settings.update(learning_starts=100, gradient_steps=1, ensemble_size=2, n_elites=1, model_hidden_sizes=(16,),
-                        model_train_freq=100, model_max_epochs=2, rollouts_per_step=4)
+        settings.update(learning_starts=100, gradient_steps=1, model_kwargs=dict(n_members=2, n_elites=1, hidden_sizes=(16,)),
+                        model_fit_kwargs=dict(max_epochs=2), model_train_freq=100, rollouts_per_step=4)
         n_timesteps = 300
     model = MBPO("MlpPolicy", make_env(), termination_fn=out_of_arena, seed=0, verbose=1, **settings)
     model.learn(n_timesteps, log_interval=10)

@@ -54,15 +54,15 @@ def mean_angle_error(model, n_steps: int) -> float:
 def main() -> None:
     th.set_num_threads(1)
     settings = dict(
-        ensemble_size=5, model_hidden_sizes=(200, 200), planner="cem",
+        model_kwargs=dict(n_members=5, hidden_sizes=(200, 200)), model_fit_kwargs=dict(max_epochs=25), planner="cem",
         planner_kwargs=dict(population_size=200, iterations=3), horizon=15, n_particles=10, propagation="fixed",
-        learning_starts=200, model_train_freq=200, model_max_epochs=25,
+        learning_starts=200, model_train_freq=200,
     )
     n_timesteps, eval_steps = 1000, 200
     if QUICK:
-        settings.update(ensemble_size=2, n_elites=1, model_hidden_sizes=(16,),
+        settings.update(model_kwargs=dict(n_members=2, n_elites=1, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2),
                         planner_kwargs=dict(population_size=8, iterations=1),
-                        horizon=3, n_particles=2, learning_starts=50, model_train_freq=50, model_max_epochs=2)
+                        horizon=3, n_particles=2, learning_starts=50, model_train_freq=50)
         n_timesteps, eval_steps = 100, 20
     model = sb3_mbrl.PETS("MPCPolicy", "Pendulum-v1", reward_fn=hold_at_45_degrees, seed=0, verbose=1, **settings)
     model.learn(n_timesteps)

@@ -79,14 +79,22 @@ def _convert_common(params: dict[str, Any]) -> dict[str, Any]:
         hyperparams["batch_size"] = 2 ** hyperparams.pop("batch_size_pow")
     if "net_arch" in hyperparams:
         hyperparams["policy_kwargs"] = dict(net_arch=list(NET_ARCHS[hyperparams.pop("net_arch")]))
+    # model settings go to model_kwargs / model_fit_kwargs (a sampled dict replaces the YAML entry's, as rl-zoo3 does
+    # with policy_kwargs: the model's other settings are then the algorithm's defaults)
+    model_kwargs: dict[str, Any] = {}
     if "model_arch" in hyperparams:
-        hyperparams["model_hidden_sizes"] = list(MODEL_ARCHS[hyperparams.pop("model_arch")])
+        model_kwargs["hidden_sizes"] = list(MODEL_ARCHS[hyperparams.pop("model_arch")])
+    if "ensemble_size" in hyperparams:
+        model_kwargs["n_members"] = hyperparams.pop("ensemble_size")
+        model_kwargs["n_elites"] = _elites(model_kwargs["n_members"])
+    if model_kwargs:
+        hyperparams["model_kwargs"] = model_kwargs
+    if "model_max_epochs" in hyperparams:
+        hyperparams["model_fit_kwargs"] = dict(max_epochs=hyperparams.pop("model_max_epochs"))
     if "rollout_length" in hyperparams:
         # a constant rollout length k: the schedule [epoch_min, epoch_max, k_min, k_max] with k_min = k_max = k
         k = int(hyperparams.pop("rollout_length"))
         hyperparams["rollout_schedule"] = [0, 0, k, k]
-    if "ensemble_size" in hyperparams:
-        hyperparams["n_elites"] = _elites(hyperparams["ensemble_size"])
     return hyperparams
 
 
@@ -133,7 +141,7 @@ MBPO_SPACE: SearchSpace = (
     ("rollout_length", ("rollout_schedule",), _categorical("rollout_length", [1, 2, 5, 10, 15])),
     ("rollouts_per_step", ("rollouts_per_step",), _categorical("rollouts_per_step", [50, 100, 200, 400])),
     ("model_train_freq", ("model_train_freq",), _categorical("model_train_freq", [100, 250, 500])),
-    ("model_arch", ("model_hidden_sizes",), _categorical("model_arch", ["small", "medium", "big"])),
+    ("model_arch", ("model_kwargs",), _categorical("model_arch", ["small", "medium", "big"])),
 )
 
 
@@ -164,8 +172,8 @@ DYNA_DQN_SPACE: SearchSpace = (
     ("exploration_final_eps", ("exploration_final_eps",), _float("exploration_final_eps", 0.0, 0.2)),
     ("target_update_interval", ("target_update_interval",), _int("target_update_interval", 1, 1000, log=True)),
     ("net_arch", ("policy_kwargs",), _categorical("net_arch", list(NET_ARCHS))),
-    ("ensemble_size", ("ensemble_size", "n_elites"), _categorical("ensemble_size", [3, 5, 7])),
-    ("model_arch", ("model_hidden_sizes",), _categorical("model_arch", ["small", "medium"])),
+    ("ensemble_size", ("model_kwargs",), _categorical("ensemble_size", [3, 5, 7])),
+    ("model_arch", ("model_kwargs",), _categorical("model_arch", ["small", "medium"])),
     ("model_train_freq", ("model_train_freq",), _categorical("model_train_freq", [64, 128, 256, 512])),
     ("rollouts_per_step", ("rollouts_per_step",), _categorical("rollouts_per_step", [5, 10, 20, 50])),
     ("real_ratio", ("real_ratio",), _float("real_ratio", 0.1, 0.9)),
@@ -196,17 +204,17 @@ PETS_SPACE: SearchSpace = (
     ("propagation", ("propagation",), _categorical("propagation", ["fixed", "random"])),
     ("population_size", ("planner_kwargs",), _categorical("population_size", [100, 200, 400, 500])),
     ("iterations", ("planner_kwargs",), _int("iterations", 2, 6)),
-    ("ensemble_size", ("ensemble_size",), _categorical("ensemble_size", [5, 7])),
-    ("model_arch", ("model_hidden_sizes",), _categorical("model_arch", ["medium", "big", "wide"])),
-    ("model_max_epochs", ("model_max_epochs",), _categorical("model_max_epochs", [5, 10, 25, 50])),
+    ("ensemble_size", ("model_kwargs",), _categorical("ensemble_size", [5, 7])),
+    ("model_arch", ("model_kwargs",), _categorical("model_arch", ["medium", "big", "wide"])),
+    ("model_max_epochs", ("model_fit_kwargs",), _categorical("model_max_epochs", [5, 10, 25, 50])),
 )
 
 
 def convert_pets_params(params: dict[str, Any]) -> dict[str, Any]:
     """Optuna params of :func:`sample_pets_params` to PETS arguments."""
     hyperparams = _convert_common(params)
-    # PETS keeps its ensemble's elites as configured: only MBPO-style samplers derive them
-    hyperparams.pop("n_elites", None)
+    # PETS keeps its model's default elites (5, valid for every sampled size): only MBPO-style samplers derive them
+    hyperparams.get("model_kwargs", {}).pop("n_elites", None)
     planner_kwargs = {key: hyperparams.pop(key) for key in ("population_size", "iterations") if key in hyperparams}
     if planner_kwargs:
         hyperparams["planner_kwargs"] = planner_kwargs
@@ -620,7 +628,7 @@ def enjoy(argv: Sequence[str]) -> None:
 
 
 def plot(argv: Sequence[str]) -> None:
-    """``sb3-mbrl plot curves|model``: see :mod:`sb3_mbrl.plots`."""
+    """``sb3-mbrl plot curves|model|diagnose``: see :mod:`sb3_mbrl.plots`."""
     from sb3_mbrl import plots
 
     plots.main(list(argv))

@@ -43,12 +43,13 @@ class RSSRecorder(BaseCallback):
 CASES = {
     "MBPO": (MBPO, "Pendulum-v1", dict(
         buffer_size=1000, learning_starts=200, gradient_steps=1, batch_size=64, policy_kwargs=dict(net_arch=[32]),
-        ensemble_size=3, n_elites=2, model_hidden_sizes=(32,), model_train_freq=200, rollouts_per_step=10,
-        model_max_epochs=3, epoch_length=200, rollout_schedule=(1, 1, 2, 2),
+        model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(32,)), model_fit_kwargs=dict(max_epochs=3),
+        model_train_freq=200, rollouts_per_step=10, epoch_length=200, rollout_schedule=(1, 1, 2, 2),
     )),
     "DynaDQN": (DynaDQN, "CartPole-v1", dict(
-        buffer_size=1000, learning_starts=200, policy_kwargs=dict(net_arch=[32]), ensemble_size=3, n_elites=2,
-        model_hidden_sizes=(32,), model_train_freq=200, rollouts_per_step=10, model_max_epochs=3, epoch_length=200,
+        buffer_size=1000, learning_starts=200, policy_kwargs=dict(net_arch=[32]),
+        model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(32,)), model_fit_kwargs=dict(max_epochs=3),
+        model_train_freq=200, rollouts_per_step=10, epoch_length=200,
     )),
 }
 

@@ -41,20 +41,23 @@ class Case:
 
 CASES = [
     Case(MBPO, "Pendulum-v1", dict(
-        learning_starts=100, gradient_steps=1, batch_size=32, policy_kwargs=dict(net_arch=[16]), ensemble_size=3,
-        n_elites=2, model_hidden_sizes=(16,), model_train_freq=100, rollouts_per_step=4, model_max_epochs=2,
+        learning_starts=100, gradient_steps=1, batch_size=32, policy_kwargs=dict(net_arch=[16]),
+        model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2),
+        model_train_freq=100, rollouts_per_step=4,
         epoch_length=100,
     )),
     # FrozenLake's time limit keeps greedy evaluation episodes finite
     Case(DynaDQN, "CartPole-v1", dict(
-        learning_starts=100, policy_kwargs=dict(net_arch=[16]), ensemble_size=3, n_elites=2, model_hidden_sizes=(16,),
-        model_train_freq=100, rollouts_per_step=4, model_max_epochs=2, epoch_length=100, train_freq=1,
+        learning_starts=100, policy_kwargs=dict(net_arch=[16]), model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)),
+        model_fit_kwargs=dict(max_epochs=2),
+        model_train_freq=100, rollouts_per_step=4, epoch_length=100, train_freq=1,
         gradient_steps=1, batch_size=32,
     )),
     Case(DynaQ, "FrozenLake-v1", dict(n_planning_steps=5), policy="TabularQPolicy", multi_env=False),
     Case(PETS, "Pendulum-v1", dict(
-        ensemble_size=3, n_elites=2, model_hidden_sizes=(16,), planner_kwargs=dict(population_size=20, iterations=2),
-        horizon=5, n_particles=2, learning_starts=100, model_train_freq=100, model_max_epochs=2,
+        model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2),
+        planner_kwargs=dict(population_size=20, iterations=2),
+        horizon=5, n_particles=2, learning_starts=100, model_train_freq=100,
     ), policy="MPCPolicy"),
 ]
 

@@ -18,7 +18,9 @@ from sb3_mbrl import MBPO, PETS, DynaDQN, DynaQ
 from sb3_mbrl.common.envs.wrappers import FlattenDictObservation
 from sb3_mbrl.common.models import ModelPredictionError, ModelSample
 
-MODEL_KWARGS = dict(ensemble_size=3, n_elites=2, model_hidden_sizes=(16,), model_train_freq=50, model_max_epochs=2)
+MODEL_KWARGS = dict(
+    model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2), model_train_freq=50
+)
 NEURAL = {
     "MBPO": (MBPO, "Pendulum-v1", "MlpPolicy", dict(
         learning_starts=50, gradient_steps=1, batch_size=16, policy_kwargs=dict(net_arch=[16]), rollouts_per_step=2,

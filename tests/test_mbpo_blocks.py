@@ -22,12 +22,9 @@ TINY = dict(
     gradient_steps=1,
     batch_size=32,
     policy_kwargs=dict(net_arch=[16]),
-    ensemble_size=3,
-    n_elites=2,
-    model_hidden_sizes=(16,),
+    model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2),
     model_train_freq=100,
     rollouts_per_step=4,
-    model_max_epochs=2,
     epoch_length=100,
 )
 

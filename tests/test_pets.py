@@ -19,18 +19,17 @@ from sb3_mbrl.common.planning import CEMOptimizer, ICEMOptimizer, MPPIOptimizer,
 
 # Tiny settings: every test below runs in a few seconds on one core.
 TINY = dict(
-    ensemble_size=3,
-    n_elites=2,
-    model_hidden_sizes=(16,),
+    model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=3),
     planner_kwargs=dict(population_size=20, iterations=2),
     horizon=5,
     n_particles=2,
     learning_starts=50,
-    model_max_epochs=3,
 )
 
 
 def tiny(env="Pendulum-v1", **overrides) -> PETS:
+    if "model_kwargs" in overrides:  # on top of the tiny model
+        overrides["model_kwargs"] = {**TINY["model_kwargs"], **overrides["model_kwargs"]}
     return PETS("MPCPolicy", env, **{**TINY, "seed": 0, **overrides})
 
 
@@ -68,12 +67,8 @@ def test_learns_inverted_pendulum():
     model = PETS(
         "MPCPolicy",
         "InvertedPendulum-v5",
-        ensemble_size=5,
-        n_elites=5,
-        model_hidden_sizes=(64, 64),
-        model_batch_size=32,
-        model_max_epochs=300,
-        model_patience=300,
+        model_kwargs=dict(n_members=5, n_elites=5, hidden_sizes=(64, 64)),
+        model_fit_kwargs=dict(batch_size=32, max_epochs=300, patience=300),
         planner_kwargs=dict(population_size=100, iterations=3),
         horizon=20,
         propagation="mean",
@@ -344,7 +339,7 @@ def test_bad_settings():
     with pytest.raises(ValueError, match="planning_dtype"):
         tiny(planning_dtype="int8")
     with pytest.raises(ValueError, match="n_elites"):
-        tiny(ensemble_size=2, n_elites=3)
+        tiny(model_kwargs=dict(n_members=2, n_elites=3))
     with pytest.raises(ValueError, match="model_train_freq"):
         tiny(model_train_freq=0)
     with pytest.raises(ValueError, match="needs a reward function"):
@@ -386,6 +381,6 @@ def test_swingup_model_inputs_are_preprocessed(tmp_path):
     obs = np.array([0.1, 3.0, 0.0, 0.5], np.float32)
     assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
     # None: raw observations; other strings are rejected
-    assert tiny(env=env_id, model_obs_preprocess=None).dynamics_model.in_dim == 4 + 1
-    with pytest.raises(ValueError, match="model_obs_preprocess"):
-        tiny(env=env_id, model_obs_preprocess="sincos")
+    assert tiny(env=env_id, model_kwargs=dict(obs_preprocess=None)).dynamics_model.in_dim == 4 + 1
+    with pytest.raises(ValueError, match="obs_preprocess"):
+        tiny(env=env_id, model_kwargs=dict(obs_preprocess="sincos"))

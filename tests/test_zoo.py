@@ -24,21 +24,22 @@ ZOO_KEYS = {
 }
 # Overrides that make any MBPO entry run in seconds
 TINY_MBPO = [
-    "learning_starts:100", "gradient_steps:1", "batch_size:32", "ensemble_size:2", "n_elites:1",
-    "model_hidden_sizes:[16]", "policy_kwargs:dict(net_arch=[16])", "rollouts_per_step:4", "model_train_freq:100",
-    "model_max_epochs:2", "rollout_schedule:[1,1,1,1]",
+    "learning_starts:100", "gradient_steps:1", "batch_size:32", "model_kwargs:dict(n_members=2,n_elites=1,hidden_sizes=[16])",
+    "policy_kwargs:dict(net_arch=[16])", "rollouts_per_step:4", "model_train_freq:100",
+    "model_fit_kwargs:dict(max_epochs=2)", "rollout_schedule:[1,1,1,1]",
 ]
 # Cheap settings for the algorithms still being merged (hyperparameter names of their planned APIs)
 TINY = {
     "mbpo": ("Pendulum-v1", TINY_MBPO),
     "pets": ("Pendulum-v1", [
-        "learning_starts:50", "model_train_freq:100", "model_max_epochs:2", "ensemble_size:2", "n_elites:1",
-        "model_hidden_sizes:[16]", "horizon:3", "n_particles:2", "planner_kwargs:dict(population_size=8,iterations=1)",
+        "learning_starts:50", "model_train_freq:100", "model_fit_kwargs:dict(max_epochs=2)",
+        "model_kwargs:dict(n_members=2,n_elites=1,hidden_sizes=[16])", "horizon:3", "n_particles:2",
+        "planner_kwargs:dict(population_size=8,iterations=1)",
     ]),
     "dyna_dqn": ("CartPole-v1", [
-        "learning_starts:100", "train_freq:50", "gradient_steps:5", "ensemble_size:2", "n_elites:1",
-        "model_hidden_sizes:[16]", "policy_kwargs:dict(net_arch=[16])", "model_train_freq:100",
-        "rollouts_per_step:2", "model_max_epochs:2",
+        "learning_starts:100", "train_freq:50", "gradient_steps:5",
+        "model_kwargs:dict(n_members=2,n_elites=1,hidden_sizes=[16])", "policy_kwargs:dict(net_arch=[16])",
+        "model_train_freq:100", "rollouts_per_step:2", "model_fit_kwargs:dict(max_epochs=2)",
     ]),
     "dyna_q": ("sb3_mbrl/DynaMaze-v0", []),
 }
@@ -119,7 +120,7 @@ def test_mbpo_entries_build(env_id, tmp_path, monkeypatch):
     kwargs = {k: v for k, v in entry.items() if k not in ZOO_KEYS}
     kwargs.update(policy_kwargs=eval(kwargs.get("policy_kwargs", "None")), buffer_size=1000)
     model = MBPO(env=env, **kwargs)
-    assert model.dynamics_model.n_members == entry["ensemble_size"]
+    assert model.dynamics_model.n_members == entry["model_kwargs"]["n_members"]
     model.predict(env.observation_space.sample())
     if env_id == "Ant-v5":
         assert env.observation_space.shape == (27,)  # the paper's observation, without contact forces
@@ -220,10 +221,10 @@ def test_samplers_and_converters(algo, monkeypatch):
     if cls is not None:
         assert set(sampled) <= constructor_params(cls)
     # hyperparameters fixed with --hyperparams are not tuned
-    monkeypatch.setattr(zoo, "PINNED_HYPERPARAMS", {"learning_rate", "policy_kwargs", "model_hidden_sizes"})
+    monkeypatch.setattr(zoo, "PINNED_HYPERPARAMS", {"learning_rate", "policy_kwargs", "model_kwargs"})
     trial = study.ask()
     sampled = zoo_algo.sampler(trial, 1, 1, {"using_her_replay_buffer": False, "her_kwargs": {}})
-    assert not {"learning_rate", "policy_kwargs", "model_hidden_sizes"} & set(sampled)
+    assert not {"learning_rate", "policy_kwargs", "model_kwargs"} & set(sampled)
     assert not {"learning_rate", "net_arch", "model_arch"} & set(trial.params)
 
 
@@ -246,7 +247,7 @@ def test_default_train_writes_where_rl_zoo_does(default_run):
     with np.load(run_dir / "evaluations.npz") as data:
         assert list(data["timesteps"]) == [150, 300] and data["results"].shape == (2, 2)
     config = yaml.load((run_dir / "Pendulum-v1" / "config.yml").read_text(), Loader=yaml.UnsafeLoader)
-    assert dict(config)["model_hidden_sizes"] == [64, 64]  # from the embedded zoo_configs/mbpo.yml
+    assert dict(config)["model_kwargs"]["hidden_sizes"] == [64, 64]  # from the embedded zoo_configs/mbpo.yml
     args = yaml.load((run_dir / "Pendulum-v1" / "args.yml").read_text(), Loader=yaml.UnsafeLoader)
     assert args["num_threads"] == 1 and args["progress"] and args["conf_file"].endswith("mbpo.yml")
     assert "300/300" in result.stdout  # the progress bar
@@ -363,8 +364,9 @@ def test_model_metrics_reach_the_logger_output(tmp_path):
     from stable_baselines3.common.logger import configure
 
     model = MBPO("MlpPolicy", "Pendulum-v1", learning_starts=100, gradient_steps=1, batch_size=32,
-                 policy_kwargs=dict(net_arch=[16]), ensemble_size=2, n_elites=1, model_hidden_sizes=(16,),
-                 model_train_freq=100, rollouts_per_step=4, model_max_epochs=2, seed=0)
+                 policy_kwargs=dict(net_arch=[16]), model_kwargs=dict(n_members=2, n_elites=1, hidden_sizes=(16,)),
+                 model_fit_kwargs=dict(max_epochs=2),
+                 model_train_freq=100, rollouts_per_step=4, seed=0)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(400, log_interval=1)
     header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")

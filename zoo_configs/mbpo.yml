@@ -26,11 +26,9 @@ Pendulum-v1:
   batch_size: 256
   gradient_steps: 5
   policy_kwargs: "dict(net_arch=[64, 64])"
-  ensemble_size: 5
-  n_elites: 3
-  model_hidden_sizes: [64, 64]
+  model_kwargs: {n_members: 5, n_elites: 3, hidden_sizes: [64, 64]}
+  model_fit_kwargs: {max_epochs: 30}
   model_train_freq: 250
-  model_max_epochs: 30
   rollouts_per_step: 50
   rollout_schedule: [1, 1, 1, 1]
   epoch_length: 1000
@@ -45,9 +43,7 @@ InvertedPendulum-v5:
   gradient_steps: 10
   target_entropy: -0.05
   policy_kwargs: "dict(net_arch=[256, 256])"
-  ensemble_size: 7
-  n_elites: 5
-  model_hidden_sizes: [200, 200, 200, 200]
+  model_kwargs: {n_members: 7, n_elites: 5, hidden_sizes: [200, 200, 200, 200]}
   model_train_freq: 250
   rollouts_per_step: 400
   rollout_schedule: [1, 15, 1, 1]
@@ -67,9 +63,7 @@ Hopper-v5: &mujoco-defaults
   gradient_steps: 20
   target_entropy: -1
   policy_kwargs: "dict(net_arch=[256, 256])"
-  ensemble_size: 7
-  n_elites: 5
-  model_hidden_sizes: [200, 200, 200, 200]
+  model_kwargs: {n_members: 7, n_elites: 5, hidden_sizes: [200, 200, 200, 200]}
   model_train_freq: 250
   rollouts_per_step: 400
   rollout_schedule: [20, 150, 1, 15]
@@ -115,9 +109,7 @@ PointMaze_UMazeDense-v3:
   learning_starts: 1000
   gradient_steps: 10
   policy_kwargs: "dict(net_arch=[256, 256])"
-  ensemble_size: 5
-  n_elites: 3
-  model_hidden_sizes: [200, 200, 200]
+  model_kwargs: {n_members: 5, n_elites: 3, hidden_sizes: [200, 200, 200]}
   model_train_freq: 250
   rollouts_per_step: 100
   rollout_schedule: [1, 1, 1, 1]
@@ -137,9 +129,7 @@ FetchReachDense-v4:
   learning_starts: 1000
   gradient_steps: 10
   policy_kwargs: "dict(net_arch=[64, 64])"
-  ensemble_size: 5
-  n_elites: 3
-  model_hidden_sizes: [200, 200, 200]
+  model_kwargs: {n_members: 5, n_elites: 3, hidden_sizes: [200, 200, 200]}
   model_train_freq: 250
   rollouts_per_step: 100
   rollout_schedule: [1, 1, 1, 1]

@@ -12,8 +12,8 @@
 Pendulum-v1:
   n_timesteps: 3000
   policy: 'MPCPolicy'
-  ensemble_size: 5
-  model_hidden_sizes: [200, 200]
+  model_kwargs: {n_members: 5, hidden_sizes: [200, 200]}
+  model_fit_kwargs: {max_epochs: 25}
   planner: 'cem'
   planner_kwargs:
     population_size: 200
@@ -25,13 +25,12 @@ Pendulum-v1:
   propagation: 'fixed'
   learning_starts: 200
   model_train_freq: 200
-  model_max_epochs: 25
 
 InvertedPendulum-v5:
   n_timesteps: 5000
   policy: 'MPCPolicy'
-  ensemble_size: 5
-  model_hidden_sizes: [200, 200, 200]
+  model_kwargs: {n_members: 5, hidden_sizes: [200, 200, 200]}
+  model_fit_kwargs: {max_epochs: 25}
   planner: 'cem'
   planner_kwargs:
     population_size: 200
@@ -43,13 +42,12 @@ InvertedPendulum-v5:
   propagation: 'fixed'
   learning_starts: 250
   model_train_freq: 250
-  model_max_epochs: 25
 
 sb3_mbrl/CartPoleSwingUp-v0:
   n_timesteps: 10000
   policy: 'MPCPolicy'
-  ensemble_size: 5
-  model_hidden_sizes: [500, 500, 500]
+  model_kwargs: {n_members: 5, hidden_sizes: [500, 500, 500]}
+  model_fit_kwargs: {max_epochs: 5}
   planner: 'cem'
   planner_kwargs:
     population_size: 400
@@ -61,14 +59,13 @@ sb3_mbrl/CartPoleSwingUp-v0:
   propagation: 'fixed'
   learning_starts: 200
   model_train_freq: 200
-  model_max_epochs: 5
 
 # Gymnasium's Reacher is the planar 2-link arm (50-step episodes), not the paper's 7-DoF Reacher3D.
 Reacher-v5:
   n_timesteps: 5000
   policy: 'MPCPolicy'
-  ensemble_size: 5
-  model_hidden_sizes: [200, 200, 200]
+  model_kwargs: {n_members: 5, hidden_sizes: [200, 200, 200]}
+  model_fit_kwargs: {max_epochs: 5}
   planner: 'cem'
   planner_kwargs:
     population_size: 400
@@ -80,13 +77,12 @@ Reacher-v5:
   propagation: 'fixed'
   learning_starts: 250
   model_train_freq: 250
-  model_max_epochs: 5
 
 HalfCheetah-v5:
   n_timesteps: !!float 300000
   policy: 'MPCPolicy'
-  ensemble_size: 5
-  model_hidden_sizes: [200, 200, 200, 200]
+  model_kwargs: {n_members: 5, hidden_sizes: [200, 200, 200, 200]}
+  model_fit_kwargs: {max_epochs: 5}
   planner: 'cem'
   planner_kwargs:
     population_size: 500
@@ -98,4 +94,3 @@ HalfCheetah-v5:
   propagation: 'fixed'
   learning_starts: 1000
   model_train_freq: 1000
-  model_max_epochs: 5

@@ -21,7 +21,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
-from sb3_mbrl.common.callbacks import ImaginationCallback, ModelLearningCallback
+from sb3_mbrl.common.callbacks import ImaginationCallback, ModelLearningCallback, rollout_length
+from sb3_mbrl.common.model_settings import OFF_POLICY_RESERVED, resolve_model_fit_kwargs, resolve_model_kwargs
 from sb3_mbrl.common.models import EnsembleDynamicsModel
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
@@ -29,6 +30,7 @@ from sb3_mbrl.common.utils import (
     BufferActionAdapter,
     check_finite_transition,
     check_n_steps,
+    resolve_callable,
     resolve_termination,
     vec_env_task_key,
     with_fused_adam,
@@ -74,17 +76,8 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
 
     def _init_model_based(
         self,
-        ensemble_size: int,
-        n_elites: int,
-        model_hidden_sizes: Sequence[int],
-        model_activation: str,
-        model_learning_rate: float,
-        model_weight_decays: Sequence[float] | None,
-        model_batch_size: int,
-        model_holdout_ratio: float,
-        model_patience: int,
-        model_max_epochs: int | None,
-        model_max_time_s: float | None,
+        model_kwargs: dict[str, Any] | None,
+        model_fit_kwargs: dict[str, Any] | None,
         model_train_freq: int,
         rollouts_per_step: int,
         rollout_schedule: Sequence[float] | None,
@@ -92,37 +85,38 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         model_retain_epochs: int,
         real_ratio: float,
         rollout_batch_size: int,
-        termination_fn: TerminationFn | None,
-        reward_fn: RewardFn | None,
+        termination_fn: TerminationFn | str | None,
+        reward_fn: RewardFn | str | None,
         learn_termination: bool | None,
-        model_max_steps: int | None = None,
-        termination_pos_weight: float = 1.0,
         imagined_n_steps: int | None = 1,
+        model_defaults: dict[str, Any] | None = None,
+        model_fit_defaults: dict[str, Any] | None = None,
     ) -> None:
         """
-        Store the model hyperparameters (after the host's ``__init__``, before ``_setup_model``).
+        Check and store the model settings (after the host's ``__init__``, before ``_setup_model``).
 
-        ``model_max_steps`` caps the gradient steps of each fit (None: no cap), so that early fits on little data
-        still get many epochs while late fits on a large buffer stay cheap; ``termination_pos_weight`` weighs the
-        terminal rows in the learned termination head's loss; ``imagined_n_steps`` makes the imagined rows n-step
-        returns under the current policy (:class:`ImaginationCallback`'s ``n_steps``). Their defaults keep MBPO's
-        behaviour. ``rollout_schedule=None`` / ``imagined_n_steps=None`` are resolved in ``_setup_model``, once the
-        source of imagined terminations is known, by :meth:`_auto_imagination`.
+        ``model_kwargs`` / ``model_fit_kwargs`` are merged over the algorithm's ``model_defaults`` /
+        ``model_fit_defaults`` (:mod:`sb3_mbrl.common.model_settings`); ``imagined_n_steps`` makes the imagined rows
+        n-step returns under the current policy (:class:`ImaginationCallback`'s ``n_steps``).
+        ``rollout_schedule=None`` / ``imagined_n_steps=None`` are resolved in ``_setup_model``, once the source of
+        imagined terminations is known, by :meth:`_auto_imagination`. Everything that can be checked without
+        training is checked here: a wrong key, a schedule of the wrong length, a reward or termination function that
+        is not callable (or an import path that does not resolve).
         """
+        name = type(self).__name__
         if imagined_n_steps is not None:
             imagined_n_steps = check_n_steps(imagined_n_steps, "imagined_n_steps")
-        self.ensemble_size = ensemble_size
-        self.n_elites = n_elites
-        self.model_hidden_sizes = tuple(model_hidden_sizes)
-        self.model_activation = model_activation
-        self.model_learning_rate = model_learning_rate
-        self.model_weight_decays = model_weight_decays
-        self.model_batch_size = model_batch_size
-        self.model_holdout_ratio = model_holdout_ratio
-        self.model_patience = model_patience
-        self.model_max_epochs = model_max_epochs
-        self.model_max_steps = model_max_steps
-        self.model_max_time_s = model_max_time_s
+        if rollout_schedule is not None:
+            rollout_length(rollout_schedule, 0)  # validates its length and values
+        for arg, value in (("model_train_freq", model_train_freq), ("rollouts_per_step", rollouts_per_step),
+                           ("epoch_length", epoch_length), ("model_retain_epochs", model_retain_epochs),
+                           ("rollout_batch_size", rollout_batch_size)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name}: {arg} must be an integer >= 1, got {value!r}")
+        if not 0.0 < real_ratio <= 1.0:
+            raise ValueError(f"{name}: real_ratio must be in (0, 1], got {real_ratio}")
+        self.model_kwargs = resolve_model_kwargs(name, model_kwargs, model_defaults or {}, OFF_POLICY_RESERVED)
+        self.model_fit_kwargs = resolve_model_fit_kwargs(name, model_fit_kwargs, model_fit_defaults or {})
         self.model_train_freq = model_train_freq
         self.rollouts_per_step = rollouts_per_step
         self.rollout_schedule = None if rollout_schedule is None else tuple(rollout_schedule)
@@ -130,10 +124,9 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         self.model_retain_epochs = model_retain_epochs
         self.real_ratio = real_ratio
         self.rollout_batch_size = rollout_batch_size
-        self.termination_fn = termination_fn
-        self.reward_fn = reward_fn
+        self.termination_fn = resolve_callable(termination_fn, "termination_fn")
+        self.reward_fn = resolve_callable(reward_fn, "reward_fn")
         self.learn_termination = learn_termination
-        self.termination_pos_weight = termination_pos_weight
         self.imagined_n_steps = imagined_n_steps
         self._task_key = vec_env_task_key(self.env)  # saved, so load() without an env still finds the task
 
@@ -154,22 +147,14 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
                 self.rollout_schedule = tuple(schedule)
             if self.imagined_n_steps is None:
                 self.imagined_n_steps = int(n_steps)
-        if self.verbose >= 1:
-            print(f"{type(self).__name__}: imagined terminations come from {source}")
-        self.termination_source = source
+        self.termination_source = source  # printed at the first learn() (not at every load())
         self.dynamics_model = EnsembleDynamicsModel(
             self.observation_space,
             self.action_space,
-            n_members=self.ensemble_size,
-            n_elites=self.n_elites,
-            hidden_sizes=self.model_hidden_sizes,
-            activation=self.model_activation,
+            **self.model_kwargs,
             learn_termination=learn_termination,
-            termination_pos_weight=self.termination_pos_weight,
             termination_fn=BufferActionAdapter(fn, self.action_space) if fn is not None else None,
             reward_fn=BufferActionAdapter(self.reward_fn, self.action_space) if self.reward_fn is not None else None,
-            weight_decays=self.model_weight_decays,
-            learning_rate=self.model_learning_rate,
             device=self.device,
         )
 
@@ -203,14 +188,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
             # 1. every `model_train_freq` env steps: fit the ensemble on the whole real buffer
             ModelLearningCallback(
                 model_train_freq=self.model_train_freq,
-                fit_kwargs=dict(
-                    batch_size=self.model_batch_size,
-                    holdout_ratio=self.model_holdout_ratio,
-                    patience=self.model_patience,
-                    max_epochs=self.model_max_epochs,
-                    max_steps=self.model_max_steps,
-                    max_time_s=self.model_max_time_s,
-                ),
+                fit_kwargs=dict(self.model_fit_kwargs),
                 verbose=self.verbose,
             ),
             # 2. after each fit: branch `rollouts_per_step * (steps since the last fit)` rollouts of length k(epoch)
@@ -230,10 +208,13 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
     def _with_model_callbacks(self, callback: MaybeCallback) -> list:
         """The model callbacks first (they must run before the user's), then the user's callbacks."""
         user_callbacks = [] if callback is None else (list(callback) if isinstance(callback, list) else [callback])
+        if self.verbose >= 1 and not getattr(self, "_printed_termination_source", False):  # type: ignore[attr-defined]
+            print(f"{type(self).__name__}: imagined terminations come from {self.termination_source}")
+            self._printed_termination_source = True
         return [*self.model_callbacks(), *user_callbacks]
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "dynamics_model"]  # type: ignore[misc]
+        return [*super()._excluded_save_params(), "dynamics_model", "_printed_termination_source"]  # type: ignore[misc]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()  # type: ignore[misc]

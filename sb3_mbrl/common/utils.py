@@ -52,6 +52,39 @@ class BufferActionAdapter:
         return self.fn(obs, action, next_obs)
 
 
+def resolve_callable(value: Any, name: str) -> Any:
+    """
+    A reward or termination function given as a callable, an import path ``"package.module:function"`` (as in
+    rl-zoo YAML files, where a Python object cannot be written), or None.
+
+    :param value: the function, its import path, or None
+    :param name: the argument's name (for error messages)
+    :return: the function, or None
+    """
+    if value is None or callable(value):
+        return value
+    if isinstance(value, str):
+        module_name, sep, attr = value.partition(":")
+        if not sep or not module_name or not attr:
+            raise ValueError(
+                f"{name} must be a function or an import path 'package.module:function', got {value!r}"
+            )
+        import importlib
+
+        try:
+            obj: Any = importlib.import_module(module_name)
+        except ImportError as err:
+            raise ValueError(f"{name}={value!r}: cannot import module {module_name!r} ({err})") from err
+        for part in attr.split("."):
+            if not hasattr(obj, part):
+                raise ValueError(f"{name}={value!r}: module {module_name!r} has no attribute {attr!r}")
+            obj = getattr(obj, part)
+        if not callable(obj):
+            raise ValueError(f"{name}={value!r} is a {type(obj).__name__}, not a function")
+        return obj
+    raise ValueError(f"{name} must be a function or an import path 'package.module:function', got {type(value).__name__}")
+
+
 def resolve_termination(
     env: VecEnv | None, task_key: str | None, termination_fn: Any, learn_termination: bool | None
 ) -> tuple[Any, bool, str]:

@@ -1,4 +1,4 @@
 from sb3_mbrl.dyna_dqn.dyna_dqn import DynaDQN
-from sb3_mbrl.dyna_dqn.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+from sb3_mbrl.dyna_dqn.policies import MlpPolicy
 
-__all__ = ["CnnPolicy", "DynaDQN", "MlpPolicy", "MultiInputPolicy"]
+__all__ = ["DynaDQN", "MlpPolicy"]

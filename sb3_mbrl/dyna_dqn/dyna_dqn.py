@@ -9,7 +9,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.dqn import DQN
-from stable_baselines3.dqn.policies import CnnPolicy, DQNPolicy, MlpPolicy, MultiInputPolicy
+from stable_baselines3.dqn.policies import DQNPolicy, MlpPolicy
 
 from sb3_mbrl.common.model_based import ModelBasedMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
@@ -58,8 +58,7 @@ class DynaDQN(ModelBasedMixin, DQN):
     ``exploration_fraction`` is a fraction of the ``total_timesteps`` of ``learn()`` (the zoo trains CartPole for
     50k steps).
 
-    :param policy: The policy model to use (MlpPolicy, CnnPolicy, ...); the dynamics model needs flat Box
-        observations, so in practice MlpPolicy
+    :param policy: The policy model to use: MlpPolicy (the dynamics model needs flat Box observations)
     :param env: The environment to learn from (if registered in Gym, can be str); Discrete actions only
     :param learning_rate: The learning rate of the Q-network's Adam optimizer, it can be a function of the current
         progress remaining (from 1 to 0)
@@ -91,19 +90,16 @@ class DynaDQN(ModelBasedMixin, DQN):
     :param policy_kwargs: additional arguments to be passed to the policy on creation (default:
         ``dict(net_arch=[256, 256])``, the rl-zoo's CartPole-v1 network); fused Adam is added as for MBPO
         (:func:`~sb3_mbrl.common.utils.with_fused_adam`)
-    :param ensemble_size: number of members of the dynamics-model ensemble
-    :param n_elites: members used for imagination, chosen by holdout error at each fit
-    :param model_hidden_sizes: hidden layer sizes of each ensemble member
-    :param model_activation: activation of the dynamics model (SiLU as in MBPO)
-    :param model_learning_rate: Adam learning rate of the dynamics model
-    :param model_weight_decays: per-layer L2 coefficients of the model (None: MBPO's)
-    :param model_batch_size: minibatch size of the model fit
-    :param model_holdout_ratio: fraction of real data held out for early stopping and elite selection
-    :param model_patience: epochs without holdout improvement before a fit stops
-    :param model_max_epochs: cap on epochs per fit (None: until early stopping)
-    :param model_max_steps: cap on gradient steps per fit (None: no cap): early fits on little data still run many
-        epochs, late fits on a large buffer stay cheap (fits warm-start from the previous weights)
-    :param model_max_time_s: cap on seconds per fit (None: no cap; a cap makes runs machine-dependent)
+    :param model_kwargs: keyword arguments of the dynamics model, :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel`,
+        under its own names (``n_members``, ``n_elites``, ``hidden_sizes``, ``activation``, ``learning_rate``,
+        ``weight_decays``, ``termination_pos_weight``, ...), merged over DynaDQN's defaults
+        ``dict(n_members=5, n_elites=3, hidden_sizes=(64, 64), termination_pos_weight=5.0)``: a small model, and a
+        learned termination head (where one is used) whose terminal rows weigh 5, since terminations are rare. The
+        spaces, the device and the reward/termination sources are set by DynaDQN (their own arguments below)
+    :param model_fit_kwargs: keyword arguments of each model fit, :func:`~sb3_mbrl.common.models.fit_dynamics_model`
+        (``batch_size``, ``holdout_ratio``, ``patience``, ``max_epochs``, ``max_steps``, ``max_time_s``, ...), merged
+        over DynaDQN's default ``dict(max_steps=1000)``: early fits on little data still run many epochs, late fits
+        on a large buffer stay cheap (fits warm-start from the previous weights)
     :param model_train_freq: env steps between model fits (fits happen at the end of a ``train_freq`` chunk)
     :param rollouts_per_step: imagined rollouts per env step since the last fit (branched after each fit)
     :param rollout_schedule: ``[epoch_min, epoch_max, k_min, k_max]``: rollout length grows linearly from
@@ -120,8 +116,6 @@ class DynaDQN(ModelBasedMixin, DQN):
         learned reward
     :param learn_termination: learn a termination classifier and use it (None: iff no termination function is
         known; True: also where the task's function is known, unless a ``termination_fn`` is given)
-    :param termination_pos_weight: weight of terminal rows in the learned termination head's cross-entropy
-        (terminations are rare: above 1 it misses fewer of them, at the price of more false ones)
     :param imagined_n_steps: n-step returns inside the imagined rollouts, under the current policy (model-based
         value expansion, https://arxiv.org/abs/1803.00101): each imagined row carries the discounted reward sum of
         up to n imagined steps and bootstraps with ``gamma ** n`` (SB3's ``discounts`` field); 1: one-step rows.
@@ -136,11 +130,10 @@ class DynaDQN(ModelBasedMixin, DQN):
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
-        "MlpPolicy": MlpPolicy,
-        "CnnPolicy": CnnPolicy,
-        "MultiInputPolicy": MultiInputPolicy,
-    }
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy}
+    # model_kwargs / model_fit_kwargs defaults (a user's keys are merged over them)
+    MODEL_DEFAULTS: ClassVar[dict[str, Any]] = dict(n_members=5, n_elites=3, hidden_sizes=(64, 64), termination_pos_weight=5.0)
+    MODEL_FIT_DEFAULTS: ClassVar[dict[str, Any]] = dict(max_steps=1000)
 
     def __init__(
         self,
@@ -166,18 +159,8 @@ class DynaDQN(ModelBasedMixin, DQN):
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
-        ensemble_size: int = 5,
-        n_elites: int = 3,
-        model_hidden_sizes: Sequence[int] = (64, 64),
-        model_activation: str = "silu",
-        model_learning_rate: float = 1e-3,
-        model_weight_decays: Sequence[float] | None = None,
-        model_batch_size: int = 256,
-        model_holdout_ratio: float = 0.2,
-        model_patience: int = 5,
-        model_max_epochs: int | None = None,
-        model_max_steps: int | None = 1000,
-        model_max_time_s: float | None = None,
+        model_kwargs: dict[str, Any] | None = None,
+        model_fit_kwargs: dict[str, Any] | None = None,
         model_train_freq: int = 1000,
         rollouts_per_step: int = 20,
         rollout_schedule: Sequence[float] | None = None,
@@ -185,10 +168,9 @@ class DynaDQN(ModelBasedMixin, DQN):
         model_retain_epochs: int = 1,
         real_ratio: float = 0.5,
         rollout_batch_size: int = 50_000,
-        termination_fn: TerminationFn | None = None,
-        reward_fn: RewardFn | None = None,
+        termination_fn: TerminationFn | str | None = None,
+        reward_fn: RewardFn | str | None = None,
         learn_termination: bool | None = None,
-        termination_pos_weight: float = 5.0,
         imagined_n_steps: int | None = None,
         verbose: int = 0,
         seed: int | None = None,
@@ -215,16 +197,12 @@ class DynaDQN(ModelBasedMixin, DQN):
             policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device, _init_setup_model=False,
         )
         self._init_model_based(
-            ensemble_size=ensemble_size, n_elites=n_elites, model_hidden_sizes=model_hidden_sizes,
-            model_activation=model_activation, model_learning_rate=model_learning_rate,
-            model_weight_decays=model_weight_decays, model_batch_size=model_batch_size,
-            model_holdout_ratio=model_holdout_ratio, model_patience=model_patience, model_max_epochs=model_max_epochs,
-            model_max_time_s=model_max_time_s, model_train_freq=model_train_freq, rollouts_per_step=rollouts_per_step,
-            rollout_schedule=rollout_schedule, epoch_length=epoch_length, model_retain_epochs=model_retain_epochs,
-            real_ratio=real_ratio, rollout_batch_size=rollout_batch_size, termination_fn=termination_fn,
-            reward_fn=reward_fn, learn_termination=learn_termination, model_max_steps=model_max_steps,
-            termination_pos_weight=termination_pos_weight,
-            imagined_n_steps=imagined_n_steps,
+            model_kwargs=model_kwargs, model_fit_kwargs=model_fit_kwargs, model_train_freq=model_train_freq,
+            rollouts_per_step=rollouts_per_step, rollout_schedule=rollout_schedule, epoch_length=epoch_length,
+            model_retain_epochs=model_retain_epochs, real_ratio=real_ratio, rollout_batch_size=rollout_batch_size,
+            termination_fn=termination_fn, reward_fn=reward_fn, learn_termination=learn_termination,
+            imagined_n_steps=imagined_n_steps, model_defaults=self.MODEL_DEFAULTS,
+            model_fit_defaults=self.MODEL_FIT_DEFAULTS,
         )
         if _init_setup_model:
             self._setup_model()

@@ -1,5 +1,6 @@
-"""DynaDQN acts with DQN's Q-network policies (the dynamics model itself needs flat Box observations)."""
+"""DynaDQN acts with DQN's Q-network MlpPolicy (the dynamics model needs flat Box observations, so image and Dict
+policies could never pass DynaDQN's space check)."""
 
-from stable_baselines3.dqn.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+from stable_baselines3.dqn.policies import MlpPolicy
 
-__all__ = ["CnnPolicy", "MlpPolicy", "MultiInputPolicy"]
+__all__ = ["MlpPolicy"]

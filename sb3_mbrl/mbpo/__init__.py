@@ -1,4 +1,4 @@
 from sb3_mbrl.mbpo.mbpo import MBPO
-from sb3_mbrl.mbpo.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+from sb3_mbrl.mbpo.policies import EnsembleCriticSACPolicy, MlpPolicy
 
-__all__ = ["MBPO", "CnnPolicy", "MlpPolicy", "MultiInputPolicy"]
+__all__ = ["MBPO", "EnsembleCriticSACPolicy", "MlpPolicy"]

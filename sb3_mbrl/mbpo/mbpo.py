@@ -10,7 +10,7 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.sac import SAC
-from stable_baselines3.sac.policies import CnnPolicy, MlpPolicy, MultiInputPolicy
+from stable_baselines3.sac.policies import MlpPolicy
 
 from sb3_mbrl.common.model_based import ModelBasedMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
@@ -40,7 +40,7 @@ class MBPO(ModelBasedMixin, SAC):
     per env step, ``real_ratio=0.05``, 20 gradient steps per env step, retain 1 epoch); per-task settings
     (rollout schedule, learning starts, termination) belong in the rl-zoo YAML files.
 
-    :param policy: The policy model to use (MlpPolicy, CnnPolicy, ...)
+    :param policy: The policy model to use: ``MlpPolicy`` (SAC's) or ``EnsembleCriticPolicy`` (its critics batched)
     :param env: The environment to learn from (if registered in Gym, can be str)
     :param learning_rate: learning rate for adam optimizer of the agent (actor, critics, entropy coefficient)
     :param buffer_size: size of the real replay buffer
@@ -69,17 +69,15 @@ class MBPO(ModelBasedMixin, SAC):
     :param policy_kwargs: additional arguments passed to the policy on creation; unless they choose an optimiser or
         an Adam implementation, ``optimizer_kwargs={"fused": True}`` is added where the device supports it (the
         same steps, less time per update: :func:`~sb3_mbrl.common.utils.with_fused_adam`)
-    :param ensemble_size: number of members of the dynamics-model ensemble
-    :param n_elites: members used for imagination, chosen by holdout error at each fit
-    :param model_hidden_sizes: hidden layer sizes of each ensemble member
-    :param model_activation: activation of the dynamics model (SiLU as in MBPO)
-    :param model_learning_rate: Adam learning rate of the dynamics model
-    :param model_weight_decays: per-layer L2 coefficients of the model (None: MBPO's)
-    :param model_batch_size: minibatch size of the model fit
-    :param model_holdout_ratio: fraction of real data held out for early stopping and elite selection
-    :param model_patience: epochs without holdout improvement before a fit stops
-    :param model_max_epochs: cap on epochs per fit (None: until early stopping)
-    :param model_max_time_s: cap on seconds per fit (None: no cap)
+    :param model_kwargs: keyword arguments of the dynamics model, :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel`,
+        under its own names (``n_members``, ``n_elites``, ``hidden_sizes``, ``activation``, ``learning_rate``,
+        ``weight_decays``, ``probabilistic``, ``autocast_dtype``, ``obs_preprocess``, ...), merged over its defaults
+        (MBPO's model: 7 members, 5 elites, 4 hidden layers of 200 SiLU units, Adam 1e-3, MBPO's weight decays).
+        The spaces, the device and the reward/termination sources are set by MBPO (their own arguments below)
+    :param model_fit_kwargs: keyword arguments of each model fit,
+        :func:`~sb3_mbrl.common.models.fit_dynamics_model` (``batch_size``, ``holdout_ratio``, ``patience``,
+        ``max_epochs``, ``max_steps``, ``max_time_s``, ...), merged over its defaults (MBPO's: batch 256, 20 %
+        holdout, early stopping after 5 epochs without improvement)
     :param model_train_freq: env steps between model fits
     :param rollouts_per_step: imagined rollouts per env step (branched after each fit)
     :param rollout_schedule: ``[epoch_min, epoch_max, k_min, k_max]``: rollout length grows linearly from
@@ -90,8 +88,10 @@ class MBPO(ModelBasedMixin, SAC):
     :param real_ratio: fraction of real transitions in each SAC batch
     :param rollout_batch_size: imagined rollouts computed together (bounds peak memory)
     :param termination_fn: ``f(obs, action, next_obs) -> bool tensor`` for imagined terminations (env-space
-        actions); default: the known function of the env's task, else a learned head
-    :param reward_fn: ``f(obs, action, next_obs) -> float tensor`` to use instead of the learned reward
+        actions), or its import path ``"package.module:function"`` (for YAML files); default: the known function of
+        the env's task, else a learned head
+    :param reward_fn: ``f(obs, action, next_obs) -> float tensor`` to use instead of the learned reward, or its
+        import path
     :param learn_termination: learn a termination classifier and use it (None: iff no termination function is
         known; True: also where the task's function is known, unless a ``termination_fn`` is given)
     :param imagined_n_steps: n-step returns inside the imagined rollouts, under the current policy (model-based
@@ -104,12 +104,15 @@ class MBPO(ModelBasedMixin, SAC):
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 
+    # image (CnnPolicy) and Dict (MultiInputPolicy) observations cannot pass MBPO's flat-Box check: not offered
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
-        "CnnPolicy": CnnPolicy,
-        "MultiInputPolicy": MultiInputPolicy,
         "EnsembleCriticPolicy": EnsembleCriticSACPolicy,
     }
+    # model_kwargs / model_fit_kwargs defaults (a user's keys are merged over them): the model's and the fit's own
+    # defaults are MBPO's
+    MODEL_DEFAULTS: ClassVar[dict[str, Any]] = {}
+    MODEL_FIT_DEFAULTS: ClassVar[dict[str, Any]] = {}
 
     def __init__(
         self,
@@ -137,17 +140,8 @@ class MBPO(ModelBasedMixin, SAC):
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
-        ensemble_size: int = 7,
-        n_elites: int = 5,
-        model_hidden_sizes: Sequence[int] = (200, 200, 200, 200),
-        model_activation: str = "silu",
-        model_learning_rate: float = 1e-3,
-        model_weight_decays: Sequence[float] | None = None,
-        model_batch_size: int = 256,
-        model_holdout_ratio: float = 0.2,
-        model_patience: int = 5,
-        model_max_epochs: int | None = None,
-        model_max_time_s: float | None = None,
+        model_kwargs: dict[str, Any] | None = None,
+        model_fit_kwargs: dict[str, Any] | None = None,
         model_train_freq: int = 250,
         rollouts_per_step: int = 400,
         rollout_schedule: Sequence[float] = (20, 100, 1, 1),
@@ -155,8 +149,8 @@ class MBPO(ModelBasedMixin, SAC):
         model_retain_epochs: int = 1,
         real_ratio: float = 0.05,
         rollout_batch_size: int = 50_000,
-        termination_fn: TerminationFn | None = None,
-        reward_fn: RewardFn | None = None,
+        termination_fn: TerminationFn | str | None = None,
+        reward_fn: RewardFn | str | None = None,
         learn_termination: bool | None = None,
         imagined_n_steps: int = 1,
         verbose: int = 0,
@@ -202,17 +196,8 @@ class MBPO(ModelBasedMixin, SAC):
             _init_setup_model=False,
         )
         self._init_model_based(
-            ensemble_size=ensemble_size,
-            n_elites=n_elites,
-            model_hidden_sizes=model_hidden_sizes,
-            model_activation=model_activation,
-            model_learning_rate=model_learning_rate,
-            model_weight_decays=model_weight_decays,
-            model_batch_size=model_batch_size,
-            model_holdout_ratio=model_holdout_ratio,
-            model_patience=model_patience,
-            model_max_epochs=model_max_epochs,
-            model_max_time_s=model_max_time_s,
+            model_kwargs=model_kwargs,
+            model_fit_kwargs=model_fit_kwargs,
             model_train_freq=model_train_freq,
             rollouts_per_step=rollouts_per_step,
             rollout_schedule=rollout_schedule,
@@ -224,6 +209,8 @@ class MBPO(ModelBasedMixin, SAC):
             reward_fn=reward_fn,
             learn_termination=learn_termination,
             imagined_n_steps=imagined_n_steps,
+            model_defaults=self.MODEL_DEFAULTS,
+            model_fit_defaults=self.MODEL_FIT_DEFAULTS,
         )
         if _init_setup_model:
             self._setup_model()

@@ -5,7 +5,6 @@ import pathlib
 import sys
 import time
 import warnings
-from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -18,16 +17,18 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import safe_mean
 
 from sb3_mbrl.common import tasks
+from sb3_mbrl.common.model_settings import MODEL_SIGNATURE_DEFAULTS, resolve_model_fit_kwargs, resolve_model_kwargs
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
-from sb3_mbrl.common.tasks import ObsPreprocessFn, RewardFn, TerminationFn
+from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import (
     check_finite_transition,
     check_model_based_spaces,
+    resolve_callable,
     resolve_termination,
     vec_env_task_key,
 )
-from sb3_mbrl.pets.policies import MPCPolicy, PlannerState, _row_seed, planning_autocast_dtype
+from sb3_mbrl.pets.policies import MPC_RESERVED, MPCPolicy, PlannerState, _row_seed, planning_autocast_dtype
 
 SelfPETS = TypeVar("SelfPETS", bound="PETS")
 
@@ -62,26 +63,25 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     7.5e-4, batch 256, 25 epochs per fit (patience 25: no early stop within them); CEM with population 350,
     5 iterations, 10% elites, momentum 0.1, horizon 15, 20 particles; 200 random steps. The paper's own cart-pole
     settings (5 members of 3 x 500, population 400, horizon 25, a fit after each episode) are one
-    ``model_hidden_sizes``/``planner_kwargs`` away. Two practical notes: an epoch over a buffer of a few hundred
+    ``model_kwargs``/``planner_kwargs`` away. Two practical notes: an epoch over a buffer of a few hundred
     transitions is only a few gradient steps, so tasks learned from little data need far more epochs per fit
-    (``model_max_epochs=200`` or more: on 300 InvertedPendulum transitions, 300 epochs instead of 50 cut the
+    (``model_fit_kwargs=dict(max_epochs=200)`` or more: on 300 InvertedPendulum transitions, 300 epochs instead of 50 cut the
     10-step prediction error of the pole angle from 0.20 to 0.011 rad); and planning is the expensive part,
     ``iterations * horizon * population_size * n_particles`` model rows per action
     (``benchmarks/pets_planning_time.py``).
 
     :param policy: the policy, ``"MPCPolicy"`` (or the class)
     :param env: the environment to learn from (if registered in Gym, can be str); Box actions with finite bounds
-    :param ensemble_size: members of the dynamics-model ensemble (PETS: 5, mbrl-lib: 7)
-    :param n_elites: members used for planning, the best on holdout data at each fit (mbrl-lib: 5)
-    :param model_hidden_sizes: hidden layer sizes of each member
-    :param model_activation: activation of the model (SiLU, as PETS)
-    :param model_learning_rate: Adam learning rate of the model
-    :param model_weight_decays: per-layer L2 coefficients of the model (None: the model's defaults)
-    :param model_batch_size: minibatch size of the model fit
-    :param model_max_epochs: cap on epochs per fit (None: until early stopping)
-    :param model_patience: epochs without holdout improvement before a fit stops
-    :param model_holdout_ratio: fraction of the data held out for early stopping and elite selection
-    :param model_max_time_s: cap on seconds per fit (None: no cap)
+    :param model_kwargs: keyword arguments of the dynamics model, :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel`,
+        under its own names (``n_members``, ``n_elites``, ``hidden_sizes``, ``activation``, ``learning_rate``,
+        ``weight_decays``, ``probabilistic``, ``obs_preprocess``, ...), merged over PETS's defaults
+        ``dict(learning_rate=7.5e-4, obs_preprocess="auto")`` (7 members, 5 elites, 4 x 200 SiLU otherwise).
+        ``obs_preprocess`` is a map of observations to the model's inputs, PETS's ``obs_preproc`` (e.g. an unwrapped
+        angle as its sine and cosine); ``"auto"``: the task's known one
+        (:func:`sb3_mbrl.common.tasks.get_obs_preprocess`: the cart-pole swing-up), None: raw observations
+    :param model_fit_kwargs: keyword arguments of each model fit, :func:`~sb3_mbrl.common.models.fit_dynamics_model`
+        (``batch_size``, ``holdout_ratio``, ``patience``, ``max_epochs``, ``max_time_s``, ...), merged over PETS's
+        defaults ``dict(max_epochs=25, patience=25)`` (mbrl-lib: 25 epochs per fit, no early stop within them)
     :param planner: trajectory optimiser: ``"cem"``, ``"icem"``, ``"mppi"`` or ``"random"`` (random shooting)
     :param planner_kwargs: keyword arguments of the optimiser (``population_size``, ``iterations``, ...; see
         :mod:`sb3_mbrl.common.planning`); for CEM the population defaults to 350
@@ -101,9 +101,6 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     :param planning_dtype: None (float32) or ``"bfloat16"`` (``"float16"``): run the model's matmuls under
         ``torch.autocast`` while planning. Off by default (speed: ``benchmarks/results/pets_planning_time.json``;
         returns: ``benchmarks/results/pets_bf16_returns.json``)
-    :param model_obs_preprocess: map of observations to the model's inputs, PETS's ``obs_preproc`` (e.g. an
-        unwrapped angle as its sine and cosine); ``"auto"``: the task's known one
-        (:func:`sb3_mbrl.common.tasks.get_obs_preprocess`: the cart-pole swing-up), None: raw observations
     :param stats_window_size: window size for the rollout logging (episodes)
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments of the policy (:class:`MPCPolicy`)
@@ -115,6 +112,9 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MPCPolicy": MPCPolicy}
+    # model_kwargs / model_fit_kwargs defaults (a user's keys are merged over them): mbrl-lib's cart-pole PETS
+    MODEL_DEFAULTS: ClassVar[dict[str, Any]] = dict(learning_rate=7.5e-4, obs_preprocess="auto")
+    MODEL_FIT_DEFAULTS: ClassVar[dict[str, Any]] = dict(max_epochs=25, patience=25)
     policy: MPCPolicy
     replay_buffer: ReplayBuffer
 
@@ -122,17 +122,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         self,
         policy: str | type[MPCPolicy] = "MPCPolicy",
         env: GymEnv | str | None = None,
-        ensemble_size: int = 7,
-        n_elites: int = 5,
-        model_hidden_sizes: Sequence[int] = (200, 200, 200, 200),
-        model_activation: str = "silu",
-        model_learning_rate: float = 7.5e-4,
-        model_weight_decays: Sequence[float] | None = None,
-        model_batch_size: int = 256,
-        model_max_epochs: int | None = 25,
-        model_patience: int = 25,
-        model_holdout_ratio: float = 0.2,
-        model_max_time_s: float | None = None,
+        model_kwargs: dict[str, Any] | None = None,
+        model_fit_kwargs: dict[str, Any] | None = None,
         planner: str = "cem",
         planner_kwargs: dict[str, Any] | None = None,
         horizon: int = 15,
@@ -141,12 +132,11 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         learning_starts: int = 200,
         model_train_freq: int = -1,
         buffer_size: int = 1_000_000,
-        reward_fn: RewardFn | None = None,
-        termination_fn: TerminationFn | None = None,
+        reward_fn: RewardFn | str | None = None,
+        termination_fn: TerminationFn | str | None = None,
         learn_reward: bool | None = None,
         learn_termination: bool | None = None,
         planning_dtype: str | None = None,
-        model_obs_preprocess: ObsPreprocessFn | str | None = "auto",
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -163,13 +153,18 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
             raise ValueError(
                 f"model_train_freq must be a positive number of env steps, or -1 (episode ends), got {model_train_freq}"
             )
-        if not 1 <= n_elites <= ensemble_size:
-            raise ValueError(f"n_elites must be in [1, ensemble_size={ensemble_size}], got {n_elites}")
+        model_kwargs = resolve_model_kwargs("PETS", model_kwargs, self.MODEL_DEFAULTS, MPC_RESERVED)
+        model_fit_kwargs = resolve_model_fit_kwargs("PETS", model_fit_kwargs, self.MODEL_FIT_DEFAULTS)
+        preprocess = model_kwargs.get("obs_preprocess")
+        if isinstance(preprocess, str) and preprocess != "auto":
+            raise ValueError(
+                f"model_kwargs obs_preprocess must be 'auto', None or a function obs -> model input, got {preprocess!r}"
+            )
         planning_autocast_dtype(planning_dtype)  # validate early
         super().__init__(
             policy,
             env,
-            learning_rate=model_learning_rate,
+            learning_rate=model_kwargs.get("learning_rate", MODEL_SIGNATURE_DEFAULTS["learning_rate"]),
             policy_kwargs=policy_kwargs,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
@@ -178,17 +173,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
-        self.ensemble_size = ensemble_size
-        self.n_elites = n_elites
-        self.model_hidden_sizes = tuple(model_hidden_sizes)
-        self.model_activation = model_activation
-        self.model_learning_rate = model_learning_rate
-        self.model_weight_decays = model_weight_decays
-        self.model_batch_size = model_batch_size
-        self.model_max_epochs = model_max_epochs
-        self.model_patience = model_patience
-        self.model_holdout_ratio = model_holdout_ratio
-        self.model_max_time_s = model_max_time_s
+        self.model_kwargs = model_kwargs
+        self.model_fit_kwargs = model_fit_kwargs
         self.planner = planner
         self.planner_kwargs = dict(planner_kwargs or {})
         self.horizon = horizon
@@ -197,16 +183,11 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         self.learning_starts = learning_starts
         self.model_train_freq = model_train_freq
         self.buffer_size = buffer_size
-        self.reward_fn = reward_fn
-        self.termination_fn = termination_fn
+        self.reward_fn = resolve_callable(reward_fn, "reward_fn")
+        self.termination_fn = resolve_callable(termination_fn, "termination_fn")
         self.learn_reward = learn_reward
         self.learn_termination = learn_termination
         self.planning_dtype = planning_dtype
-        if isinstance(model_obs_preprocess, str) and model_obs_preprocess != "auto":
-            raise ValueError(
-                f"model_obs_preprocess must be 'auto', None or a function obs -> model input, got {model_obs_preprocess!r}"
-            )
-        self.model_obs_preprocess = model_obs_preprocess
         self._task_key = vec_env_task_key(self.env)
         self._planner_seed: int | None = None
         self._n_model_fits = 0
@@ -242,8 +223,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         term_fn, learn_termination, self.termination_source = resolve_termination(
             self.env, self._task_key, self.termination_fn, self.learn_termination
         )
-        # agents saved before model_obs_preprocess existed were built on raw observations
-        obs_preprocess = getattr(self, "model_obs_preprocess", None)
+        model_kwargs = dict(self.model_kwargs)
+        obs_preprocess = model_kwargs.pop("obs_preprocess", None)
         if isinstance(obs_preprocess, str):  # "auto": the task's known preprocessing, if any
             obs_preprocess = tasks.get_obs_preprocess(self._task_key)
         if self.verbose >= 1:
@@ -252,12 +233,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
                 print(f"PETS: model inputs preprocessed by {getattr(obs_preprocess, '__name__', obs_preprocess)}")
 
         policy_kwargs = dict(
-            ensemble_size=self.ensemble_size,
-            n_elites=self.n_elites,
-            model_hidden_sizes=self.model_hidden_sizes,
-            model_activation=self.model_activation,
-            model_learning_rate=self.model_learning_rate,
-            model_weight_decays=self.model_weight_decays,
+            model_kwargs={**model_kwargs, "obs_preprocess": obs_preprocess},
             learn_reward=learn_reward,
             learn_termination=learn_termination,
             reward_fn=reward_fn,
@@ -270,7 +246,6 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
             planning_dtype=self.planning_dtype,
             planner_seed=self._planner_seed,
             device=self.device,
-            obs_preprocess=obs_preprocess,
         )
         policy_kwargs.update(self.policy_kwargs)
         self.policy = self.policy_class(self.observation_space, self.action_space, **policy_kwargs)
@@ -431,11 +406,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
                 data["next_obs"],
                 data["rewards"],
                 data["terminations"],
-                batch_size=self.model_batch_size,
-                holdout_ratio=self.model_holdout_ratio,
-                max_epochs=self.model_max_epochs,
-                patience=self.model_patience,
-                max_time_s=self.model_max_time_s,
+                **self.model_fit_kwargs,
                 logger=self.logger,
                 generator=self._fit_generator,
             )

@@ -8,7 +8,7 @@ import hashlib
 import time
 import warnings
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -17,6 +17,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import PyTorchObs
 from stable_baselines3.common.utils import get_device
 
+from sb3_mbrl.common.model_settings import MODEL_SIGNATURE_DEFAULTS, resolve_model_kwargs
 from sb3_mbrl.common.models import EnsembleDynamicsModel
 from sb3_mbrl.common.planning import (
     PROPAGATION_METHODS,
@@ -28,8 +29,19 @@ from sb3_mbrl.common.planning import (
     shift_plan,
     trajectory_objective,
 )
-from sb3_mbrl.common.tasks import ObsPreprocessFn, RewardFn, TerminationFn
+from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import check_model_based_spaces
+
+# keys of model_kwargs that the policy sets itself
+MPC_RESERVED: dict[str, str] = {
+    "observation_space": "the policy takes it from the env",
+    "action_space": "the policy takes it from the env",
+    "device": "use the device argument",
+    "learn_reward": "use the learn_reward argument",
+    "learn_termination": "use the learn_termination argument",
+    "reward_fn": "use the reward_fn argument",
+    "termination_fn": "use the termination_fn argument",
+}
 
 #: ``planner=`` names and their optimisers (``planner_kwargs`` go to the constructor).
 PLANNERS: dict[str, type[TrajectoryOptimizer]] = {
@@ -152,13 +164,11 @@ class MPCPolicy(BasePolicy):
 
     :param observation_space: flat Box observation space
     :param action_space: bounded Box action space
-    :param ensemble_size: members of the dynamics-model ensemble
-    :param n_elites: members used for planning, chosen by holdout error at each fit
-    :param model_hidden_sizes: hidden layer sizes of each member
-    :param model_activation: activation of the model (SiLU as PETS)
-    :param model_learning_rate: Adam learning rate of the model (the optimiser is ``dynamics_model.optimizer``)
-    :param model_weight_decays: per-layer L2 coefficients of the model (None: the model's defaults)
-    :param probabilistic: Gaussian (PETS's "P") rather than deterministic members
+    :param model_kwargs: keyword arguments of the dynamics model, :class:`EnsembleDynamicsModel`, under its own names
+        (``n_members``, ``n_elites``, ``hidden_sizes``, ``activation``, ``learning_rate``, ``weight_decays``,
+        ``probabilistic``, ``obs_preprocess``, ...), merged over :attr:`MODEL_DEFAULTS` (the model's defaults with
+        PETS's learning rate 7.5e-4); the optimiser is ``dynamics_model.optimizer``. The spaces, the device and the
+        reward/termination settings are this policy's own arguments
     :param learn_reward: the model also predicts the reward (needed when ``reward_fn`` is None)
     :param learn_termination: the model also learns a termination classifier (used when ``termination_fn`` is None)
     :param reward_fn: known reward ``f(obs, action, next_obs) -> (batch,)`` used for planning instead of the
@@ -176,22 +186,17 @@ class MPCPolicy(BasePolicy):
         ``torch.autocast`` while planning (states and returns stay float32)
     :param planner_seed: seed of the planners' random generators (one generator per env and per memory)
     :param device: torch device of the model and of the planning
-    :param obs_preprocess: map of observations to model inputs (see :class:`EnsembleDynamicsModel`), or None
     """
 
     dynamics_model: EnsembleDynamicsModel
+    # model_kwargs defaults (a user's keys are merged over them): mbrl-lib's PETS learning rate
+    MODEL_DEFAULTS: ClassVar[dict[str, Any]] = dict(learning_rate=7.5e-4)
 
     def __init__(
         self,
         observation_space: spaces.Space,
         action_space: spaces.Space,
-        ensemble_size: int = 7,
-        n_elites: int = 5,
-        model_hidden_sizes: Sequence[int] = (200, 200, 200, 200),
-        model_activation: str = "silu",
-        model_learning_rate: float = 7.5e-4,
-        model_weight_decays: Sequence[float] | None = None,
-        probabilistic: bool = True,
+        model_kwargs: dict[str, Any] | None = None,
         learn_reward: bool = True,
         learn_termination: bool = False,
         reward_fn: RewardFn | None = None,
@@ -204,7 +209,6 @@ class MPCPolicy(BasePolicy):
         planning_dtype: str | None = None,
         planner_seed: int = 0,
         device: th.device | str = "auto",
-        obs_preprocess: ObsPreprocessFn | None = None,
     ):
         super().__init__(observation_space, action_space, squash_output=False)
         check_box_action_space(action_space, "MPCPolicy")
@@ -216,8 +220,8 @@ class MPCPolicy(BasePolicy):
             raise ValueError(f"n_particles must be >= 1, got {n_particles}")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
-        if not 1 <= n_elites <= ensemble_size:
-            raise ValueError(f"n_elites must be in [1, ensemble_size={ensemble_size}], got {n_elites}")
+        model_kwargs = resolve_model_kwargs("MPCPolicy", model_kwargs, self.MODEL_DEFAULTS, MPC_RESERVED)
+        n_elites = model_kwargs.get("n_elites", MODEL_SIGNATURE_DEFAULTS["n_elites"])
         planner_kwargs = dict(planner_kwargs or {})
         for reserved in ("horizon", "generator", "device", "action_low", "action_high"):
             if reserved in planner_kwargs:
@@ -232,13 +236,7 @@ class MPCPolicy(BasePolicy):
                 stacklevel=2,
             )
         self.autocast_dtype = planning_autocast_dtype(planning_dtype)
-        self.ensemble_size = ensemble_size
-        self.n_elites = n_elites
-        self.model_hidden_sizes = tuple(model_hidden_sizes)
-        self.model_activation = model_activation
-        self.model_learning_rate = model_learning_rate
-        self.model_weight_decays = model_weight_decays
-        self.probabilistic = probabilistic
+        self.model_kwargs = model_kwargs
         self.learn_reward = learn_reward
         self.learn_termination = learn_termination
         self.reward_fn = reward_fn
@@ -251,24 +249,16 @@ class MPCPolicy(BasePolicy):
         self.planning_dtype = planning_dtype
         self.planner_seed = int(planner_seed)
         self._device = get_device(device)
-        self.obs_preprocess = obs_preprocess
 
         self.dynamics_model = EnsembleDynamicsModel(
             observation_space,
             action_space,
-            n_members=ensemble_size,
-            n_elites=n_elites,
-            hidden_sizes=self.model_hidden_sizes,
-            activation=model_activation,
-            probabilistic=probabilistic,
+            **model_kwargs,
             learn_reward=learn_reward,
             learn_termination=learn_termination,
             termination_fn=termination_fn,
             reward_fn=reward_fn,
-            weight_decays=model_weight_decays,
-            learning_rate=model_learning_rate,
             device=self._device,
-            obs_preprocess=obs_preprocess,
         )
         self.action_low = th.as_tensor(action_space.low, dtype=th.float32, device=self._device).reshape(-1)
         self.action_high = th.as_tensor(action_space.high, dtype=th.float32, device=self._device).reshape(-1)
@@ -286,13 +276,7 @@ class MPCPolicy(BasePolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.update(
-            ensemble_size=self.ensemble_size,
-            n_elites=self.n_elites,
-            model_hidden_sizes=self.model_hidden_sizes,
-            model_activation=self.model_activation,
-            model_learning_rate=self.model_learning_rate,
-            model_weight_decays=self.model_weight_decays,
-            probabilistic=self.probabilistic,
+            model_kwargs=self.model_kwargs,
             learn_reward=self.learn_reward,
             learn_termination=self.learn_termination,
             reward_fn=self.reward_fn,
@@ -305,7 +289,6 @@ class MPCPolicy(BasePolicy):
             planning_dtype=self.planning_dtype,
             planner_seed=self.planner_seed,
             device=self._device,
-            obs_preprocess=self.obs_preprocess,
         )
         return data
 

@@ -18,11 +18,9 @@ CartPole-v1:
   exploration_fraction: 0.16
   exploration_final_eps: 0.04
   policy_kwargs: "dict(net_arch=[256, 256])"
-  ensemble_size: 5
-  n_elites: 3
-  model_hidden_sizes: [64, 64]
+  model_kwargs: {n_members: 5, n_elites: 3, hidden_sizes: [64, 64]}
+  model_fit_kwargs: {max_steps: 1000}
   model_train_freq: 1000
-  model_max_steps: 1000
   rollouts_per_step: 20
   rollout_schedule: [0, 1, 5, 5]
   imagined_n_steps: 5
@@ -42,11 +40,9 @@ Acrobot-v1:
   exploration_fraction: 0.12
   exploration_final_eps: 0.1
   policy_kwargs: "dict(net_arch=[256, 256])"
-  ensemble_size: 5
-  n_elites: 3
-  model_hidden_sizes: [200, 200]
+  model_kwargs: {n_members: 5, n_elites: 3, hidden_sizes: [200, 200]}
+  model_fit_kwargs: {max_epochs: 10}
   model_train_freq: 250
-  model_max_epochs: 10
   rollouts_per_step: 20
   rollout_schedule: [0, 1, 1, 1]
   real_ratio: 0.5
