@@ -13,12 +13,9 @@ TINY = dict(
     gradient_steps=1,
     batch_size=32,
     policy_kwargs=dict(net_arch=[16]),
-    ensemble_size=3,
-    n_elites=2,
-    model_hidden_sizes=(16,),
+    model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2),
     model_train_freq=100,
     rollouts_per_step=4,
-    model_max_epochs=2,
     epoch_length=100,
 )
 
@@ -29,12 +26,9 @@ PENDULUM = dict(
     batch_size=256,
     learning_rate=1e-3,
     policy_kwargs=dict(net_arch=[64, 64]),
-    ensemble_size=5,
-    n_elites=3,
-    model_hidden_sizes=(64, 64),
+    model_kwargs=dict(n_members=5, n_elites=3, hidden_sizes=(64, 64)), model_fit_kwargs=dict(max_epochs=30),
     model_train_freq=250,
     rollouts_per_step=50,
-    model_max_epochs=30,
     rollout_schedule=(1, 1, 1, 1),
     real_ratio=0.1,
 )
@@ -148,3 +142,24 @@ def test_ensemble_critic_policy_matches_per_member_and_trains():
     model.learn(300)
     assert model._n_updates > 0
     assert all(not th.equal(a, b) for a, b in zip(before, critic.parameters(), strict=True))
+
+
+def test_ensemble_critic_layer_norm_saves_and_matches_q1(tmp_path):
+    import torch as th
+
+    model = MBPO("EnsembleCriticPolicy", "Pendulum-v1", learning_starts=50, gradient_steps=2, rollouts_per_step=2,
+                 model_train_freq=50, epoch_length=50, model_kwargs=dict(n_members=2, n_elites=1, hidden_sizes=(8,)),
+                 policy_kwargs=dict(net_arch=[16, 16], critic_layer_norm=True), seed=0)
+    model.learn(100)
+    names = [name for name, _ in model.critic.named_parameters()]
+    assert "ln_weight.0" in names and "ln_bias.1" in names
+    # the LayerNorm gains were trained (they start at 1)
+    assert not th.allclose(model.critic.ln_weight[0], th.ones_like(model.critic.ln_weight[0]))
+    obs, act = th.randn(5, 3), th.rand(5, 1) * 2 - 1
+    assert th.allclose(model.critic(obs, act)[0], model.critic.q1_forward(obs, act))
+    # normalised hidden units: a huge input does not blow the Q-value up the way it does without LayerNorm
+    assert model.critic(obs * 1e4, act)[0].abs().max() < 1e3
+    model.save(tmp_path / "ln")
+    loaded = MBPO.load(tmp_path / "ln")
+    assert loaded.policy.critic_layer_norm
+    assert th.allclose(loaded.critic(obs, act)[0], model.critic(obs, act)[0])
