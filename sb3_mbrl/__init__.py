@@ -6,6 +6,7 @@ from sb3_mbrl import offline
 from sb3_mbrl.common import envs, tasks
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.callbacks import ImaginationCallback, ModelLearningCallback
+from sb3_mbrl.common.diagnostics import DiagnosticsCallback
 from sb3_mbrl.common.envs import ModelEnv, ModelVecEnv
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPredictionError, fit_dynamics_model
 from sb3_mbrl.dyna import DynaQ
@@ -24,6 +25,7 @@ __all__ = [
     "DynaDQN",
     "PETS",
     "MPCPolicy",
+    "DiagnosticsCallback",
     "EnsembleDynamicsModel",
     "ImaginationCallback",
     "ModelAugmentedReplayBuffer",

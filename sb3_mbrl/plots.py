@@ -18,6 +18,12 @@ Plots of sb3-mbrl runs, written as PNG files (matplotlib, Agg backend: no displa
       that dimension's standard deviation in the data, averaged over dimensions, and per chosen dimension);
     - ``*_model_rollouts.png``: real trajectories and imagined segments branched every ``horizon`` steps, for the
       chosen state dimensions (``--dims 0 1``).
+
+``sb3-mbrl plot diagnose RUN_FOLDER``
+    One multi-panel ``diagnostics.png`` of a run trained with
+    :class:`~sb3_mbrl.common.diagnostics.DiagnosticsCallback`, from its SB3 ``progress.csv`` (and rl-zoo3's
+    ``evaluations.npz``): learning curve, Q estimate vs Monte-Carlo return, model errors, entropy, critic loss on
+    real vs imagined rows, imagined pool (``docs/diagnostics.md``).
 """
 
 from __future__ import annotations
@@ -30,6 +36,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from sb3_mbrl.common.trajectories import (  # noqa: F401 (re-exported: they lived here first)
+    Trajectory,
+    collect_trajectories,
+    k_step_errors,
+    model_actions,
+    open_loop_predictions,
+)
 
 
 def _pyplot() -> Any:
@@ -168,113 +182,6 @@ def _save(fig: Any, output: str) -> None:
 # ---------------------------------------------------------------------------------------------------- model
 
 
-@dataclass
-class Trajectory:
-    """One real episode: raw (unnormalised) states ``s_0 .. s_T`` and the model-space actions ``a_0 .. a_{T-1}``."""
-
-    states: np.ndarray  # (T + 1, obs_dim)
-    actions: np.ndarray  # (T, act_dim) for Box, (T,) for Discrete
-
-
-def model_actions(agent: Any, actions: np.ndarray) -> np.ndarray:
-    """Actions as the dynamics model was trained on them: SB3's off-policy algorithms store Box actions rescaled
-    to [-1, 1] in their replay buffer; other actions are used as the env takes them."""
-    from gymnasium import spaces
-    from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-
-    if isinstance(agent.action_space, spaces.Box):
-        if isinstance(agent, OffPolicyAlgorithm):
-            actions = agent.policy.scale_action(actions)
-        return np.asarray(actions, dtype=np.float32)
-    return np.asarray(actions).reshape(len(actions)).astype(np.int64)
-
-
-def collect_trajectories(
-    agent: Any, env: Any, n_episodes: int, max_steps: int = 1000, deterministic: bool = True
-) -> list[Trajectory]:
-    """
-    Run the agent in a one-env VecEnv and record raw states and actions (``VecNormalize`` observations are
-    given to the agent normalised, and recorded unnormalised, as the replay buffer stores them).
-
-    :param max_steps: cap on the steps of each episode
-    """
-    from stable_baselines3.common.vec_env import unwrap_vec_normalize
-
-    if env.num_envs != 1:
-        raise ValueError(f"collect_trajectories needs a single env, got {env.num_envs}")
-    vec_normalize = unwrap_vec_normalize(env)
-
-    def raw(obs: np.ndarray) -> np.ndarray:
-        return vec_normalize.get_original_obs() if vec_normalize is not None else obs
-
-    def raw_terminal(obs: np.ndarray) -> np.ndarray:
-        # VecNormalize normalises the terminal observation it puts in the info dict
-        return vec_normalize.unnormalize_obs(obs) if vec_normalize is not None else obs
-
-    trajectories = []
-    obs = env.reset()
-    for _ in range(n_episodes):
-        states, actions = [np.asarray(raw(obs))[0].astype(np.float32)], []
-        for _ in range(max_steps):
-            action, _ = agent.predict(obs, deterministic=deterministic)
-            obs, _, dones, infos = env.step(action)
-            actions.append(model_actions(agent, action)[0])
-            next_obs = raw_terminal(infos[0]["terminal_observation"]) if dones[0] else raw(obs)[0]
-            states.append(np.asarray(next_obs).reshape(-1).astype(np.float32))
-            if dones[0]:
-                break
-        else:
-            obs = env.reset()
-        trajectories.append(Trajectory(np.stack(states), np.stack(actions)))
-    return trajectories
-
-
-def open_loop_predictions(dynamics_model: Any, trajectory: Trajectory, starts: np.ndarray, horizon: int) -> np.ndarray:
-    """
-    Roll the model open loop from ``states[t]`` for every ``t`` in ``starts``, feeding the recorded actions
-    ``a_t, a_{t+1}, ...`` (mean propagation).
-
-    :return: ``(len(starts), horizon, obs_dim)`` predicted states; NaN where ``t + k`` runs past the episode
-    """
-    n_steps = len(trajectory.actions)
-    obs = trajectory.states[starts]
-    out = np.full((len(starts), horizon, obs.shape[1]), np.nan, dtype=np.float32)
-    for k in range(horizon):
-        valid = starts + k < n_steps
-        if not valid.any():
-            break
-        action_idx = np.minimum(starts + k, n_steps - 1)
-        sample = dynamics_model.sample(obs, trajectory.actions[action_idx], propagation="mean")
-        obs = sample.next_obs.cpu().numpy()
-        out[valid, k] = obs[valid]
-    return out
-
-
-def k_step_errors(dynamics_model: Any, trajectories: Sequence[Trajectory], horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """
-    Open-loop k-step prediction error, from every real state of every trajectory.
-
-    :return: ``(horizon, obs_dim)`` RMSE of the predicted state after k = 1..horizon steps, in the data's units,
-        and the ``(obs_dim,)`` standard deviation of the real states (to normalise)
-    """
-    squared, counts = None, None
-    for traj in trajectories:
-        n_steps = len(traj.actions)
-        starts = np.arange(n_steps)
-        pred = open_loop_predictions(dynamics_model, traj, starts, horizon)
-        target_idx = starts[:, None] + np.arange(1, horizon + 1)[None, :]
-        valid = target_idx <= n_steps
-        target = traj.states[np.minimum(target_idx, n_steps)]
-        err = np.where(valid[..., None], (pred - target) ** 2, 0.0)
-        squared = err.sum(axis=0) if squared is None else squared + err.sum(axis=0)
-        counts = valid.sum(axis=0) if counts is None else counts + valid.sum(axis=0)
-    assert squared is not None and counts is not None
-    rmse = np.sqrt(squared / np.maximum(counts, 1)[:, None])
-    rmse[counts == 0] = np.nan
-    state_std = np.concatenate([t.states for t in trajectories]).std(axis=0)
-    return rmse, state_std
-
-
 def plot_model_diagnostics(
     agent: Any,
     env: Any,
@@ -339,6 +246,150 @@ def plot_model_diagnostics(
     return {"rmse": rmse, "normalized_rmse": normalized, "files": [error_file, rollout_file]}
 
 
+# ---------------------------------------------------------------------------------------------------- diagnose
+
+
+def read_progress_csv(path: str) -> dict[str, np.ndarray]:
+    """
+    Columns of an SB3 ``progress.csv`` as float arrays (empty cells and non-numbers: NaN).
+
+    :param path: the CSV file
+    """
+    import csv
+
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    columns: dict[str, np.ndarray] = {}
+    for key in rows[0].keys() if rows else []:
+        values = []
+        for row in rows:
+            try:
+                values.append(float(row.get(key) or "nan"))
+            except ValueError:
+                values.append(float("nan"))
+        columns[key] = np.asarray(values, dtype=np.float64)
+    return columns
+
+
+# panel title, y label, (column, label) pairs, log scale
+DIAGNOSE_PANELS: list[tuple[str, str, list[tuple[str, str]], bool]] = [
+    ("Q estimate vs Monte-Carlo return (real start states)", "return", [
+        ("diagnostics/q_estimate", "Q (mean over critics)"), ("diagnostics/q_estimate_min", "Q (min over critics)"),
+        ("diagnostics/mc_return", "MC return"), ("diagnostics/mc_return_soft", "MC return + entropy bonus (soft)"),
+    ], False),
+    ("Model error on the policy's trajectories", "RMSE / state std", [
+        ("diagnostics/model_one_step_error", "one-step"), ("diagnostics/model_k_step_error", "k-step open loop"),
+        ("diagnostics/model_disagreement", "ensemble disagreement"),
+    ], True),
+    ("Model reward on the policy's trajectories", "reward", [
+        ("diagnostics/model_reward_real_mean", "real reward (mean)"),
+        ("diagnostics/model_reward_pred_mean", "imagined reward (mean)"),
+        ("diagnostics/model_reward_error", "mean abs error"),
+    ], False),
+    ("Entropy coefficient and entropy", "value", [
+        ("diagnostics/ent_coef", "entropy coef"), ("diagnostics/entropy", "entropy estimate"),
+        ("diagnostics/target_entropy", "target entropy"),
+    ], False),
+    ("Critic TD loss", "loss", [
+        ("diagnostics/critic_loss_real", "real rows"), ("diagnostics/critic_loss_imagined", "imagined rows"),
+    ], True),
+    ("Imagined pool", "env steps", [
+        ("diagnostics/imagined_age_mean", "age (mean)"), ("diagnostics/imagined_age_max", "age (max)"),
+    ], False),
+    ("Last imagination", "fraction of rollouts", [
+        ("diagnostics/imagined_terminated_rollouts_frac", "cut by termination"),
+        ("diagnostics/imagined_nan_rollouts_frac", "dropped (NaN)"),
+    ], False),
+]
+
+
+def plot_run_diagnostics(run_folder: str, output: str | None = None) -> dict[str, list[str]]:
+    """
+    One multi-panel PNG of a run's training diagnostics, from its SB3 ``progress.csv`` (the
+    :class:`~sb3_mbrl.common.diagnostics.DiagnosticsCallback` keys) and ``evaluations.npz`` (rl-zoo3's
+    ``EvalCallback``), so that a collapse can be read off one picture: the learning curve, Q estimate vs Monte-Carlo
+    return, model errors, entropy, critic loss on real vs imagined rows, and the imagined pool. Missing columns are
+    skipped with a note.
+
+    :param run_folder: folder with ``progress.csv`` and/or ``evaluations.npz``
+    :param output: PNG file (default: ``<run_folder>/diagnostics.png``)
+    :return: ``drawn`` and ``missing`` column names
+    """
+    plt = _pyplot()
+    csv_path = os.path.join(run_folder, "progress.csv")
+    eval_path = os.path.join(run_folder, "evaluations.npz")
+    columns = read_progress_csv(csv_path) if os.path.isfile(csv_path) else {}
+    if not columns and not os.path.isfile(eval_path):
+        raise FileNotFoundError(f"No progress.csv or evaluations.npz in {run_folder}")
+    drawn: list[str] = []
+    missing: list[str] = []
+
+    def x_for(key: str) -> np.ndarray | None:
+        step_key = "diagnostics/timesteps" if key.startswith("diagnostics/") else "time/total_timesteps"
+        return columns.get(step_key, columns.get("time/total_timesteps"))
+
+    def draw(ax: Any, key: str, label: str) -> bool:
+        y, x = columns.get(key), x_for(key)
+        if y is None or x is None:
+            missing.append(key)
+            return False
+        ok = np.isfinite(y) & np.isfinite(x)
+        if not ok.any():
+            missing.append(key)
+            return False
+        ax.plot(x[ok], y[ok], ".-", label=label)
+        drawn.append(key)
+        return True
+
+    n_panels = 1 + len(DIAGNOSE_PANELS)
+    n_cols = 2
+    fig, axes = plt.subplots((n_panels + 1) // n_cols, n_cols, figsize=(13, 3.2 * ((n_panels + 1) // n_cols)),
+                             sharex=True, squeeze=False)
+    flat = list(axes.reshape(-1))
+    ax = flat[0]
+    any_curve = False
+    if os.path.isfile(eval_path):
+        with np.load(eval_path) as data:
+            timesteps, results = data["timesteps"], data["results"]
+        if len(timesteps):
+            ax.plot(timesteps, results.reshape(len(timesteps), -1).mean(axis=1), "k.-", label="evaluation return")
+            drawn.append("evaluations.npz")
+            any_curve = True
+    for key, label in (("eval/mean_reward", "eval/mean_reward"), ("rollout/ep_rew_mean", "training episodes")):
+        if key == "eval/mean_reward" and any_curve:
+            continue  # the same numbers as evaluations.npz
+        any_curve = draw(ax, key, label) or any_curve
+    ax.set_title("Learning curve")
+    ax.set_ylabel("episode return")
+    panels = [(ax, any_curve)]
+    for ax, (title, ylabel, keys, log_scale) in zip(flat[1:], DIAGNOSE_PANELS, strict=False):
+        found = [draw(ax, key, label) for key, label in keys]
+        if any(found) and log_scale:
+            ax.set_yscale("log")
+        ax.set_title(title)
+        ax.set_ylabel(ylabel)
+        panels.append((ax, any(found)))
+    for ax, found in panels:
+        ax.grid(alpha=0.3)
+        if found:
+            ax.legend(fontsize=8)
+        else:
+            ax.text(0.5, 0.5, "no data in this run", ha="center", va="center", transform=ax.transAxes)
+    for ax in flat[len(panels):]:
+        ax.axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("Env steps")
+        ax.xaxis.set_tick_params(labelbottom=True)
+    fig.suptitle(f"Training diagnostics: {os.path.abspath(run_folder)}", fontsize=10)
+    fig.tight_layout()
+    output = output or os.path.join(run_folder, "diagnostics.png")
+    _save(fig, output)
+    plt.close(fig)
+    if missing:
+        print(f"Skipped (not in this run): {', '.join(missing)}")
+    return {"drawn": drawn, "missing": missing}
+
+
 # ---------------------------------------------------------------------------------------------------- CLI
 
 
@@ -365,6 +416,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     model.add_argument("--dims", type=int, nargs="+", default=[0, 1], help="state dimensions to draw")
     model.add_argument("--seed", type=int, default=0)
     model.add_argument("-o", "--output", default=None, help="output prefix (default: <run folder>/<env>)")
+    diagnose = sub.add_parser(
+        "diagnose", help="training diagnostics of one run (progress.csv with DiagnosticsCallback keys, evaluations.npz)"
+    )
+    diagnose.add_argument("run_folder", help="the run's folder (progress.csv and/or evaluations.npz)")
+    diagnose.add_argument("-o", "--output", default=None, help="PNG file (default: <run folder>/diagnostics.png)")
     args = parser.parse_args(argv)
 
     if args.what == "curves":
@@ -374,6 +430,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             for c in env_curves:
                 print(f"{env_id:>24} {c.label:>16}: {c.mean[-1]:9.1f} +/- {c.std_error[-1]:.1f} at {int(c.timesteps[-1])} "
                       f"steps ({c.n_runs} run(s))")
+    elif args.what == "diagnose":
+        plot_run_diagnostics(args.run_folder, args.output)
     else:
         import torch as th
 

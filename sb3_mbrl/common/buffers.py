@@ -8,6 +8,7 @@ DQN's batches without touching their training code (SB3's ``HerReplayBuffer`` is
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,9 +21,30 @@ from stable_baselines3.common.vec_env import VecNormalize
 from sb3_mbrl.common.utils import check_n_steps
 
 
+@dataclass
+class ImaginationStats:
+    """
+    What the last imagination (one :meth:`ImaginationCallback.imagine` call) did: the imagination callback writes it
+    to the buffer's ``last_imagination``, the diagnostics callback reads it.
+
+    :param fit_step: env step of the model fit whose model imagined the rows
+    :param n_rollouts: rollouts started
+    :param n_terminated: rollouts cut short by an imagined termination
+    :param n_dropped: rollouts dropped because the model predicted NaN/inf (whole rollout batches are dropped)
+    :param n_added: imagined transitions stored
+    """
+
+    fit_step: int
+    n_rollouts: int
+    n_terminated: int
+    n_dropped: int
+    n_added: int
+
+
 class ImaginedTransitions:
     """
-    Fixed-capacity ring buffer of imagined transitions (flat arrays, no env dimension).
+    Fixed-capacity ring buffer of imagined transitions (flat arrays, no env dimension). Each row also records the env
+    step of the model fit that produced it (``fit_steps``, -1: unknown), from which the pool's age is read.
 
     :param capacity: maximum number of transitions kept (the oldest are overwritten)
     :param obs_shape: observation shape
@@ -53,13 +75,14 @@ class ImaginedTransitions:
         self.dones = np.zeros((capacity,), dtype=np.float32)
         # bootstrap discount of each row (n-step imagined returns); NaN: the algorithm's gamma (one-step rows)
         self.discounts = np.full((capacity,), np.nan, dtype=np.float32)
+        self.fit_steps = np.full((capacity,), -1, dtype=np.int64)
 
     def _ordered(self) -> tuple[np.ndarray, ...]:
         """Contents from oldest to newest."""
         idx = (np.arange(self.size) + (self.pos - self.size)) % self.capacity
         return (
             self.observations[idx], self.actions[idx], self.next_observations[idx], self.rewards[idx], self.dones[idx],
-            self.discounts[idx],
+            self.discounts[idx], self.fit_steps[idx],
         )
 
     def resize(self, capacity: int) -> None:
@@ -75,22 +98,30 @@ class ImaginedTransitions:
 
     def add(
         self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
-        discounts: np.ndarray | None = None,
+        discounts: np.ndarray | None = None, fit_steps: np.ndarray | int | None = None,
     ) -> None:
         """
         Add a batch of transitions at once (vectorised ring-buffer write).
 
+        :param obs: observations
+        :param actions: buffer-space actions
+        :param next_obs: next observations
+        :param rewards: rewards
+        :param dones: terminations
         :param discounts: per-row bootstrap discount (``gamma ** n`` for an n-step return); None: one-step rows
             (the algorithm's gamma)
+        :param fit_steps: env step of the model fit that imagined the rows (one int for all, or one per row); None:
+            unknown (-1)
         """
         n = len(obs)
         if n == 0:
             return
         if discounts is None:
             discounts = np.full((n,), np.nan, dtype=np.float32)
+        fit_steps = np.broadcast_to(np.asarray(-1 if fit_steps is None else fit_steps, dtype=np.int64), (n,))
         if n > self.capacity:  # only the newest fit
-            obs, actions, next_obs, rewards, dones, discounts = (
-                x[-self.capacity :] for x in (obs, actions, next_obs, rewards, dones, discounts)
+            obs, actions, next_obs, rewards, dones, discounts, fit_steps = (
+                x[-self.capacity :] for x in (obs, actions, next_obs, rewards, dones, discounts, fit_steps)
             )
             n = self.capacity
         idx = (self.pos + np.arange(n)) % self.capacity
@@ -100,6 +131,7 @@ class ImaginedTransitions:
         self.rewards[idx] = np.asarray(rewards).reshape(n)
         self.dones[idx] = np.asarray(dones).reshape(n)
         self.discounts[idx] = np.asarray(discounts).reshape(n)
+        self.fit_steps[idx] = fit_steps
         self.pos = int((self.pos + n) % self.capacity)
         self.size = int(min(self.size + n, self.capacity))
 
@@ -110,6 +142,8 @@ class ImaginedTransitions:
         self.__dict__.update(state)
         if "discounts" not in state:  # pickled before n-step rows existed: every row is one-step
             self.discounts = np.full((self.capacity,), np.nan, dtype=np.float32)
+        if "fit_steps" not in state:  # pickled before rows recorded their model fit: age unknown
+            self.fit_steps = np.full((self.capacity,), -1, dtype=np.int64)
 
 
 class ModelAugmentedReplayBuffer(ReplayBuffer):
@@ -170,6 +204,7 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
         self.gamma = gamma
         self.n_steps = n_steps
         self._n_step_imagined = False  # set once a row with its own discount is stored
+        self.last_imagination: ImaginationStats | None = None  # written by the imagination callback
         self.imagined = ImaginedTransitions(
             model_buffer_size, self.obs_shape, self.action_dim, observation_space.dtype, self.actions.dtype
         )
@@ -179,6 +214,7 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
         self.__dict__.setdefault("gamma", None)  # buffers pickled before n-step imagined rows existed
         self.__dict__.setdefault("_n_step_imagined", False)
         self.__dict__.setdefault("n_steps", 1)
+        self.__dict__.setdefault("last_imagination", None)  # buffers pickled before the imagination stats
 
     # ----------------------------------------------------------------- real data for the model
 
@@ -218,13 +254,19 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
 
     def add_imagined(
         self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
-        discounts: np.ndarray | None = None,
+        discounts: np.ndarray | None = None, fit_step: int | None = None,
     ) -> None:
         """
         Store a batch of imagined transitions (raw observations, buffer-space actions).
 
+        :param obs: raw observations
+        :param actions: buffer-space actions
+        :param next_obs: raw next observations
+        :param rewards: rewards
+        :param dones: imagined terminations
         :param discounts: per-row bootstrap discount of n-step rows (``rewards`` then holds the discounted
             n-step sum and ``next_obs`` the observation n steps later); None: one-step rows
+        :param fit_step: env step of the model fit whose model imagined the rows (the pool's age); None: unknown
         """
         if discounts is not None:
             if self.gamma is None:
@@ -233,7 +275,7 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
                     "(replay_buffer_kwargs=dict(gamma=...)) before adding rows with discounts."
                 )
             self._n_step_imagined = True
-        self.imagined.add(obs, actions, next_obs, rewards, dones, discounts)
+        self.imagined.add(obs, actions, next_obs, rewards, dones, discounts, fit_step)
 
     def resize_imagined(self, capacity: int) -> None:
         self.imagined.resize(capacity)
@@ -259,15 +301,36 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
             return super().sample(batch_size, env=env)
         parts = []
         if n_real > 0:
-            real = super().sample(n_real, env=env)
-            if self._with_discounts and real.discounts is None:  # one-step real rows bootstrap with gamma
-                real = real._replace(discounts=th.full_like(real.rewards, float(self.gamma)))  # type: ignore[arg-type]
-            parts.append(real)
+            parts.append(self.sample_real(n_real, env=env))
         parts.append(self._sample_imagined(n_imagined, env))
         if len(parts) == 1:
             return parts[0]
         fields = 6 if self._with_discounts else 5
         return ReplayBufferSamples(*(th.cat([p[i] for p in parts], dim=0) for i in range(fields)))
+
+    def sample_real(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """
+        A batch of real rows only, as they enter :meth:`sample`'s mixed batches (with ``discounts`` where batches
+        carry them).
+
+        :param batch_size: number of rows
+        :param env: the algorithm's VecNormalize (observations and rewards are normalised by it), or None
+        """
+        real = super().sample(batch_size, env=env)
+        if self._with_discounts and real.discounts is None:  # one-step real rows bootstrap with gamma
+            real = real._replace(discounts=th.full_like(real.rewards, float(self.gamma)))  # type: ignore[arg-type]
+        return real
+
+    def sample_imagined(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
+        """
+        A batch of imagined rows only, as they enter :meth:`sample`'s mixed batches.
+
+        :param batch_size: number of rows
+        :param env: the algorithm's VecNormalize (observations and rewards are normalised by it), or None
+        """
+        if self.imagined.size == 0:
+            raise ValueError("The imagined pool is empty: nothing to sample")
+        return self._sample_imagined(batch_size, env)
 
     def _sample_imagined(self, n: int, env: VecNormalize | None) -> ReplayBufferSamples:
         idx = np.random.randint(0, self.imagined.size, size=n)

@@ -23,7 +23,7 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
+from sb3_mbrl.common.buffers import ImaginationStats, ModelAugmentedReplayBuffer
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPredictionError
 from sb3_mbrl.common.utils import check_n_steps
 
@@ -258,17 +258,24 @@ class ImaginationCallback(BaseCallback):
         buffer.resize_imagined(self.rollouts_per_step * self.epoch_length * k * self.model_retain_epochs)
         act = self.policy_fn(algo)
         vec_normalize = algo.get_vec_normalize_env()
-        added, dropped, terminated_total = 0, 0, 0
+        # the env step of the fit that made this model, stored with each row (the pool's age, see diagnostics)
+        fit_step = int(getattr(algo, "_last_model_fit_step", algo.num_timesteps))
+        added, dropped, dropped_rollouts, terminated_total = 0, 0, 0, 0
         for start in range(0, n_rollouts, self.rollout_batch_size):
             n = min(self.rollout_batch_size, n_rollouts - start)
             try:
-                a, t = self._rollout_batch(buffer, dynamics_model, act, vec_normalize, n, k)
+                a, t = self._rollout_batch(buffer, dynamics_model, act, vec_normalize, n, k, fit_step)
             except ModelPredictionError as err:
                 dropped += 1
+                dropped_rollouts += n
                 warnings.warn(f"Dropped an imagined rollout batch: {err}")
                 continue
             added += a
             terminated_total += t
+        buffer.last_imagination = ImaginationStats(
+            fit_step=fit_step, n_rollouts=n_rollouts, n_terminated=terminated_total, n_dropped=dropped_rollouts,
+            n_added=added,
+        )
         self.logger.record("model/rollout_length", k)
         self.logger.record("model/imagined_added", added)
         self.logger.record("model/imagined_size", buffer.imagined_size)
@@ -288,6 +295,7 @@ class ImaginationCallback(BaseCallback):
         vec_normalize: VecNormalize | None,
         n: int,
         k: int,
+        fit_step: int | None = None,
     ) -> tuple[int, int]:
         """Roll ``n`` start states ``k`` steps; all-or-nothing so a NaN in a later step drops the whole batch."""
         device = dynamics_model.device
@@ -312,7 +320,7 @@ class ImaginationCallback(BaseCallback):
             chunks = self._n_step_rows(chunks, float(self.model.gamma))
         total = 0
         for chunk in chunks:
-            buffer.add_imagined(*chunk)
+            buffer.add_imagined(*chunk, fit_step=fit_step)
             total += len(chunk[0])
         return total, n_terminated
 

@@ -10,13 +10,14 @@ Q-networks one after another. :class:`EnsembleContinuousCritic` holds the ``n_cr
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-from stable_baselines3.sac.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SACPolicy
+from stable_baselines3.sac.policies import MlpPolicy, SACPolicy
 from torch import nn
 
 from sb3_mbrl.common.models.ensemble import EnsembleLinear
@@ -35,6 +36,9 @@ class EnsembleContinuousCritic(BaseModel):
     :param normalize_images: Whether to normalize images or not, dividing by 255.0
     :param n_critics: Number of critic networks
     :param share_features_extractor: Whether the features extractor is shared with the actor
+    :param layer_norm: a LayerNorm (per critic, with its own gain and bias) after each hidden layer, before the
+        activation, as in DroQ (https://arxiv.org/abs/2110.02034) and "Efficient RL with offline data"
+        (https://arxiv.org/abs/2302.02948), which keep Q-values bounded at many updates per env step
     """
 
     features_extractor: BaseFeaturesExtractor
@@ -50,6 +54,7 @@ class EnsembleContinuousCritic(BaseModel):
         normalize_images: bool = True,
         n_critics: int = 2,
         share_features_extractor: bool = True,
+        layer_norm: bool = False,
     ) -> None:
         super().__init__(observation_space, action_space, features_extractor=features_extractor,
                          normalize_images=normalize_images)
@@ -62,12 +67,22 @@ class EnsembleContinuousCritic(BaseModel):
             nn.init.kaiming_uniform_(layer.weight.transpose(1, 2), a=math.sqrt(5))
             nn.init.uniform_(layer.bias, -bound, bound)
         self.activation = activation_fn()
+        self.layer_norm = layer_norm
+        if layer_norm:
+            self.ln_weight = nn.ParameterList(nn.Parameter(th.ones(n_critics, 1, h)) for h in net_arch)
+            self.ln_bias = nn.ParameterList(nn.Parameter(th.zeros(n_critics, 1, h)) for h in net_arch)
 
     def _q_values(self, qvalue_input: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         x = qvalue_input
         for i, layer in enumerate(self.q_layers):
             x = layer(x, members)
             if i < len(self.q_layers) - 1:
+                if self.layer_norm:
+                    x = nn.functional.layer_norm(x, x.shape[-1:])
+                    weight, bias = self.ln_weight[i], self.ln_bias[i]
+                    if members is not None:
+                        weight, bias = weight[members], bias[members]
+                    x = x * weight + bias
                 x = self.activation(x)
         return x  # (n, batch, 1)
 
@@ -83,11 +98,24 @@ class EnsembleContinuousCritic(BaseModel):
 
 
 class EnsembleCriticSACPolicy(SACPolicy):
-    """SAC's MlpPolicy with the critics held as one batched :class:`EnsembleContinuousCritic`."""
+    """
+    SAC's MlpPolicy with the critics held as one batched :class:`EnsembleContinuousCritic`.
+
+    Takes SAC's ``MlpPolicy`` arguments (``net_arch``, ``n_critics``, ...) and:
+
+    :param critic_layer_norm: LayerNorm after each hidden layer of the critics (see :class:`EnsembleContinuousCritic`)
+    """
+
+    def __init__(self, *args: Any, critic_layer_norm: bool = False, **kwargs: Any) -> None:
+        self.critic_layer_norm = critic_layer_norm
+        super().__init__(*args, **kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        return {**super()._get_constructor_parameters(), "critic_layer_norm": self.critic_layer_norm}
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleContinuousCritic:
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
-        return EnsembleContinuousCritic(**critic_kwargs).to(self.device)
+        return EnsembleContinuousCritic(**critic_kwargs, layer_norm=self.critic_layer_norm).to(self.device)
 
 
-__all__ = ["CnnPolicy", "EnsembleContinuousCritic", "EnsembleCriticSACPolicy", "MlpPolicy", "MultiInputPolicy"]
+__all__ = ["EnsembleContinuousCritic", "EnsembleCriticSACPolicy", "MlpPolicy"]
