@@ -63,34 +63,43 @@ def machine() -> dict:
             "torch": th.__version__, "threads": th.get_num_threads()}
 
 
-def run_one(env_id: str, algo: str, seed: int, steps: int, eval_every: int, out: Path, overrides: dict) -> None:
+def run_one(
+    env_id: str, algo: str, seed: int, steps: int, eval_every: int, out: Path, overrides: dict, diagnostics: bool = False
+) -> None:
     import gymnasium as gym
     import torch as th
     from stable_baselines3 import SAC
     from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.logger import configure
 
-    from sb3_mbrl import MBPO
+    from sb3_mbrl import MBPO, DiagnosticsCallback
 
     th.set_num_threads(1)
     if algo == "mbpo":
         kwargs = {**CONFIGS.get(env_id, {}), **overrides}
-        model = MBPO("MlpPolicy", env_id, seed=seed, **kwargs)
+        policy = kwargs.pop("policy", "MlpPolicy")
+        model = MBPO(policy, env_id, seed=seed, **kwargs)
     else:
         kwargs = {**SAC_CONFIGS.get(env_id, {}), **overrides}
-        model = SAC("MlpPolicy", env_id, seed=seed, **kwargs)
+        policy = kwargs.pop("policy", "MlpPolicy")
+        model = SAC(policy, env_id, seed=seed, **kwargs)
+    callback = None
+    if diagnostics:  # the SB3 logger's rows (diagnostics/*, model/*, train/*) in <run>/progress.csv
+        model.set_logger(configure(str(out.with_suffix("")), ["csv"]))
+        callback = DiagnosticsCallback(diagnostics_freq=eval_every, seed=seed)
     eval_env = gym.make(env_id)
     eval_env.reset(seed=10_000 + seed)
     curve, wall, cpu = [], [], []
     start, cpu_start = time.perf_counter(), time.process_time()
     while model.num_timesteps < steps:
-        model.learn(eval_every, reset_num_timesteps=model.num_timesteps == 0)
+        model.learn(eval_every, reset_num_timesteps=model.num_timesteps == 0, callback=callback)
         mean, std = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True, warn=False)
         curve.append([model.num_timesteps, float(mean), float(std)])
         wall.append(time.perf_counter() - start)
         cpu.append(time.process_time() - cpu_start)
         print(f"{algo} seed {seed} step {model.num_timesteps}: {mean:.1f} ({wall[-1]:.0f} s)", flush=True)
         out.write_text(json.dumps({
-            "env": env_id, "algo": algo, "seed": seed, "kwargs": {k: str(v) for k, v in kwargs.items()},
+            "env": env_id, "algo": algo, "seed": seed, "policy": str(policy), "kwargs": {k: str(v) for k, v in kwargs.items()},
             "curve": curve, "wall_s": wall, "cpu_s": cpu, "s_per_env_step": wall[-1] / model.num_timesteps,
             "cpu_s_per_env_step": cpu[-1] / model.num_timesteps,
             "machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -175,6 +184,8 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--override", default="{}", help="JSON dict of hyperparameter overrides (both algos)")
     parser.add_argument("--tag", default="", help="variant name: results go to results/mbpo/<env>-<tag>/")
+    parser.add_argument("--diagnostics", action="store_true",
+                        help="log DiagnosticsCallback every --eval-every steps to <results>/<algo>_seed<k>/progress.csv")
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--threshold", type=float, default=None)
     parser.add_argument("--floor", type=float, default=None)
@@ -189,7 +200,7 @@ def main() -> None:
     if args._run:
         algo, seed = args._run[0], int(args._run[1])
         run_one(args.env, algo, seed, args.steps, args.eval_every, folder / f"{algo}_seed{seed}.json",
-                json.loads(args.override))
+                json.loads(args.override), args.diagnostics)
         return
     jobs = [(a, s) for a in args.algos for s in args.seeds]
     running: list[subprocess.Popen] = []
@@ -200,6 +211,8 @@ def main() -> None:
             time.sleep(1)
         cmd = [sys.executable, __file__, "--env", args.env, "--steps", str(args.steps), "--eval-every",
                str(args.eval_every), "--override", args.override, "--tag", args.tag, "--_run", algo, str(seed)]
+        if args.diagnostics:
+            cmd.append("--diagnostics")
         running.append(subprocess.Popen(cmd, env=env))
     for p in running:
         p.wait()

@@ -639,7 +639,8 @@ USAGE = """usage: sb3-mbrl {{train,enjoy,plot}} [options]
   train   rl-zoo3's train.py with sb3-mbrl's algorithms ({algos}); with no options, MBPO on Pendulum-v1
           from the embedded config, logs in logs/mbpo/Pendulum-v1_<id>/. `sb3-mbrl train -h` lists rl-zoo3's options.
   enjoy   rl-zoo3's enjoy.py (defaults: --algo mbpo --env Pendulum-v1 -f logs)
-  plot    curves: learning curves against SB3 baselines; model: MBPO model diagnostics (`sb3-mbrl plot -h`)
+  plot    curves: learning curves against SB3 baselines; model: model prediction errors; diagnose RUN: the training
+          diagnostics of one run (DiagnosticsCallback) next to its learning curve (`sb3-mbrl plot -h`)
 """
 
 

@@ -150,6 +150,16 @@ def test_mbpo_keys_in_logger():
     assert agent.replay_buffer.last_imagination.n_rollouts == 5 * 100
 
 
+def test_schedule_kept_across_learn_calls():
+    # learning in chunks, as the benchmarks do: one run per diagnostics_freq, not one more at each learn() start
+    agent = tiny_mbpo()
+    writer = capture_logger(agent)
+    callback = DiagnosticsCallback(diagnostics_freq=150, max_episode_steps=10, n_episodes=1)
+    for _ in range(3):
+        agent.learn(150, callback=callback, reset_num_timesteps=agent.num_timesteps == 0)
+    assert [d["diagnostics/timesteps"] for d in diagnostic_dumps(writer)] == [150, 300, 450]
+
+
 def test_on_model_fit_only():
     agent = tiny_mbpo()
     writer = capture_logger(agent)

@@ -188,7 +188,8 @@ class DiagnosticsCallback(BaseCallback):
         if self.diagnostics_env is None:
             self.diagnostics_env = self._make_env()
         self._fits_seen = getattr(algo, "_n_model_fits", 0)
-        self._last_run_step = None
+        # kept across learn() calls (a counter reset is noticed in _on_rollout_end), so that learning in chunks
+        # (learn(500) then learn(500, reset_num_timesteps=False)) keeps the diagnostics_freq schedule
         if self.progress_csv is not None:
             self._add_csv_output()
 
