@@ -9,6 +9,7 @@ import zipfile
 from dataclasses import dataclass, field
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -218,8 +219,27 @@ def test_bad_files_give_clear_errors(case, tmp_path):
     (tmp_path / "garbage.zip").write_bytes(b"this is not a zip file")
     with zipfile.ZipFile(tmp_path / "foreign.zip", "w") as archive:
         archive.writestr("readme.txt", "not an agent")
-    for name in ("truncated", "garbage", "foreign"):
-        with pytest.raises(ValueError, match=f"Could not load a {case.algo.__name__}"):
+    for name in ("truncated", "garbage"):
+        with pytest.raises(ValueError, match=f"Could not load a {case.algo.__name__} .*truncated or corrupted"):
             case.algo.load(tmp_path / f"{name}.zip")
+    with pytest.raises(ValueError, match="has no 'data' entry") as info:
+        case.algo.load(tmp_path / "foreign.zip")
+    assert "corrupt" not in str(info.value)
+    # a file with a parameter file removed: named as missing parts, not as corruption
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(tmp_path / "partial.zip", "w") as dst:
+        pth = [n for n in src.namelist() if n.endswith(".pth") and n != "pytorch_variables.pth"]
+        for entry in src.namelist():
+            if entry != pth[-1]:
+                dst.writestr(entry, src.read(entry))
+    with pytest.raises(ValueError, match="lacks parts a saved") as info:
+        case.algo.load(tmp_path / "partial.zip")
+    assert "corrupt" not in str(info.value)
+    # an env with other spaces: the spaces are named, not corruption
+    other = "MountainCar-v0" if isinstance(model.action_space, gym.spaces.Discrete) else "MountainCarContinuous-v0"
+    if case.algo.__name__ == "DynaQ":
+        other = "CliffWalking-v1"
+    with pytest.raises(ValueError, match="does not match the saved agent") as info:
+        case.algo.load(good, env=gym.make(other))
+    assert "corrupt" not in str(info.value) and "spaces do not match" in str(info.value)
     with pytest.raises(FileNotFoundError):
         case.algo.load(tmp_path / "missing.zip")
