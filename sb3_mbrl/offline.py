@@ -366,7 +366,7 @@ def fit_model_from_dataset(
     if verbose >= 1:
         print(
             f"[offline] model fitted on {int(metrics['n_transitions'])} transitions: {int(metrics['epochs'])} epochs, "
-            f"holdout mse {metrics['holdout_mse']:.4f} ({metrics['fit_time']:.1f} s)"
+            f"holdout mse {metrics['holdout_mse']:.3g} ({metrics['fit_time']:.1f} s)"
         )
     return model, metrics
 

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import glob
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -88,12 +89,20 @@ def load_evaluations(folder: str, algo: str, env_id: str) -> list[tuple[np.ndarr
     for run_dir in sorted(glob.glob(os.path.join(glob.escape(folder), algo, glob.escape(prefix) + "*"))):
         run_id = os.path.basename(run_dir)[len(prefix) :]
         path = os.path.join(run_dir, "evaluations.npz")
-        if not run_id[:1].isdigit() or not os.path.isfile(path):
+        if not run_id[:1].isdigit():
+            continue
+        if not os.path.isfile(path):
+            warnings.warn(
+                f"{run_dir} has no evaluations.npz: the run is left out of the curves (train it with --eval-freq N, "
+                "or with an EvalCallback, to record evaluations)"
+            )
             continue
         with np.load(path) as data:
             timesteps, results = data["timesteps"], data["results"]
         if len(timesteps) > 0:
             runs.append((np.asarray(timesteps, dtype=np.float64), results.reshape(len(timesteps), -1).mean(axis=1)))
+        else:
+            warnings.warn(f"{path} holds no evaluation (the run ended before its first one): left out of the curves")
     return runs
 
 

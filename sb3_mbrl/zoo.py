@@ -395,6 +395,15 @@ def _check_storage(storage: str) -> None:
         )
 
 
+def _rl_zoo_config(algo: str) -> Path | None:
+    """rl-zoo3's own hyperparameter file of one of its algorithms (``rl_zoo3/hyperparams/<algo>.yml``), if any."""
+    spec = importlib.util.find_spec("rl_zoo3")
+    if spec is None or spec.origin is None:
+        return None
+    path = Path(spec.origin).parent / "hyperparams" / f"{algo}.yml"
+    return path if path.is_file() else None
+
+
 def build_train_argv(argv: Sequence[str]) -> list[str]:
     """
     The command line handed to rl-zoo3's ``train()``: our defaults first, then the user's arguments.
@@ -425,8 +434,10 @@ def build_train_argv(argv: Sequence[str]) -> list[str]:
         defaults += ["--progress"]
     if opts.storage is not None:
         _check_storage(opts.storage)
-    entry = _yaml_entry(config, env_id) if config is not None and env_id is not None else None
-    if opts.eval_freq is None and not opts.optimize and entry is not None:
+    entry_config = config if config is not None else _rl_zoo_config(algo_name)  # baselines: rl-zoo3's own file
+    entry = _yaml_entry(entry_config, env_id) if entry_config is not None and env_id is not None else None
+    if opts.eval_freq is None and not opts.optimize and (entry is not None or opts.n_timesteps):
+        entry = entry or {}
         n_timesteps = opts.n_timesteps if opts.n_timesteps is not None and opts.n_timesteps > 0 else None
         if n_timesteps is None and "n_timesteps" in entry:
             n_timesteps = int(float(entry["n_timesteps"]))

@@ -117,3 +117,18 @@ def test_termination_source_printed_once_at_learn_not_at_load(tmp_path, capsys):
     model.save(tmp_path / "m")
     MBPO.load(tmp_path / "m")
     assert "imagined terminations come from" not in capsys.readouterr().out
+
+
+def test_learn_below_learning_starts_warns():
+    model = MBPO("MlpPolicy", "Pendulum-v1", **{**TINY_SAC, "learning_starts": 100},
+                 model_kwargs=dict(n_members=2, n_elites=1, hidden_sizes=(8,)))
+    with pytest.warns(UserWarning, match=r"before learning_starts=100: the agent will only act randomly"):
+        model.learn(50)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        model.learn(80, reset_num_timesteps=False)  # 50 + 80 > 100: learns, no warning
+    dqn = DynaDQN("MlpPolicy", "CartPole-v1", learning_starts=1000)
+    with pytest.warns(UserWarning, match="learning_starts=1000"):
+        dqn.learn(10)

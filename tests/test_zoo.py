@@ -144,7 +144,12 @@ def test_user_options_win_and_baselines_use_rl_zoo_configs():
     # user values come last, so they win in argparse even when repeated
     assert zoo.build_train_argv(["--algo", "sac", "--env", "Pendulum-v1"])[-4:] == ["--algo", "sac", "--env", "Pendulum-v1"]
     sac_argv = zoo.build_train_argv(["--algo", "sac", "--env", "Pendulum-v1"])
-    assert "--conf-file" not in sac_argv and "--eval-freq" not in sac_argv  # rl-zoo3's own sac.yml and settings
+    assert "--conf-file" not in sac_argv  # rl-zoo3's own sac.yml and settings
+    # ... but 20 evaluations, of the 20k steps of rl-zoo3's sac.yml entry or of the user's -n (rl-zoo3's fixed 25000
+    # would record none in a short baseline run, which `plot curves` would then leave out)
+    assert sac_argv[sac_argv.index("--eval-freq") + 1] == "1000"
+    sac_short = zoo.build_train_argv(["--algo", "sac", "--env", "Pendulum-v1", "-n", "4000"])
+    assert sac_short[sac_short.index("--eval-freq") + 1] == "200"
     custom = zoo.build_train_argv(["-conf", "my.yml", "--eval-freq", "10", "--no-progress"])
     assert "--conf-file" not in custom and "--progress" not in custom and "--no-progress" not in custom
     assert "--progress" not in zoo.build_train_argv(["--optimize", "--storage", "x.log"])
@@ -272,7 +277,10 @@ def test_plot_commands_write_png(default_run, tmp_path):
         run_dir.mkdir(parents=True)
         np.savez(run_dir / "evaluations.npz", timesteps=np.array([100, 200, 300]),
                  results=np.array([[-1500.0], [-1200.0], [-900.0]]) + offset, ep_lengths=np.full((3, 1), 200))
+    (logs / "sac" / "Pendulum-v1_3").mkdir()  # a run without evaluations: left out, with a warning that says so
     curves_png = tmp_path / "curves.png"
+    with pytest.warns(UserWarning, match="Pendulum-v1_3 has no evaluations.npz"):
+        plots.load_evaluations(str(logs), "sac", "Pendulum-v1")
     plots.main(["curves", "--env", "Pendulum-v1", "-f", str(logs), "-o", str(curves_png)])
     assert curves_png.stat().st_size > 0
     curves = plots.plot_learning_curves(["Pendulum-v1"], [str(logs)], output=str(tmp_path / "c2.png"))["Pendulum-v1"]

@@ -144,7 +144,7 @@ class ModelLearningCallback(BaseCallback):
             m = self.last_metrics
             print(
                 f"[model] step {algo.num_timesteps}: fitted on {int(m['n_transitions'])} transitions, "
-                f"{int(m['epochs'])} epochs, holdout mse {m['holdout_mse']:.4f} ({m['fit_time']:.2f} s)"
+                f"{int(m['epochs'])} epochs, holdout mse {m['holdout_mse']:.3g} ({m['fit_time']:.2f} s)"
             )
 
 

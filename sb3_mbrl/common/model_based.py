@@ -205,6 +205,18 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         ]
         # 3. the host's train() samples `real_ratio` real / rest imagined from ModelAugmentedReplayBuffer.sample()
 
+    def _warn_if_only_random(self, total_timesteps: int, reset_num_timesteps: bool) -> None:
+        """Warn when a ``learn()`` call ends before ``learning_starts``: the run would only act randomly."""
+        start = 0 if reset_num_timesteps else self.num_timesteps  # type: ignore[attr-defined]
+        learning_starts = self.learning_starts  # type: ignore[attr-defined]
+        if start + total_timesteps <= learning_starts:
+            warnings.warn(
+                f"{type(self).__name__}.learn({total_timesteps}) ends at step {start + total_timesteps}, before "
+                f"learning_starts={learning_starts}: the agent will only act randomly and neither the model nor the "
+                "policy will be trained. Pass a larger total_timesteps or a smaller learning_starts.",
+                stacklevel=3,
+            )
+
     def _with_model_callbacks(self, callback: MaybeCallback) -> list:
         """The model callbacks first (they must run before the user's), then the user's callbacks."""
         user_callbacks = [] if callback is None else (list(callback) if isinstance(callback, list) else [callback])

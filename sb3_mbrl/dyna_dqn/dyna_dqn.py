@@ -68,7 +68,8 @@ class DynaDQN(ModelBasedMixin, DQN):
     :param batch_size: Minibatch size for each gradient update (real and imagined rows together)
     :param tau: the soft update coefficient ("Polyak update", between 0 and 1) default 1 for hard update
     :param gamma: the discount factor
-    :param train_freq: Update the model every ``train_freq`` steps. Alternatively pass a tuple of frequency and unit
+    :param train_freq: Run DQN's ``train()`` (its gradient steps) every ``train_freq`` steps (the dynamics model has its
+        own ``model_train_freq``). Alternatively pass a tuple of frequency and unit
         like ``(5, "step")`` or ``(2, "episode")``.
     :param gradient_steps: How many gradient steps to do after each rollout (see ``train_freq``); -1: as many as
         env steps done during the rollout
@@ -220,6 +221,7 @@ class DynaDQN(ModelBasedMixin, DQN):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfDynaDQN:
+        self._warn_if_only_random(total_timesteps, reset_num_timesteps)
         return super().learn(
             total_timesteps=total_timesteps,
             callback=self._with_model_callbacks(callback),

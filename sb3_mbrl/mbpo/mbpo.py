@@ -49,7 +49,8 @@ class MBPO(ModelBasedMixin, SAC):
     :param batch_size: Minibatch size for each SAC gradient update
     :param tau: the soft update coefficient ("Polyak update", between 0 and 1)
     :param gamma: the discount factor
-    :param train_freq: Update the model every ``train_freq`` steps (int or tuple of frequency and unit)
+    :param train_freq: Run SAC's ``train()`` (its gradient steps) every ``train_freq`` steps (int or tuple of
+        frequency and unit); the dynamics model has its own ``model_train_freq``
     :param gradient_steps: SAC gradient steps after each rollout (MBPO: 20 per env step; -1: as many as steps)
     :param action_noise: the action noise type (None by default)
     :param replay_buffer_class: a subclass of :class:`ModelAugmentedReplayBuffer` (default: that class)
@@ -224,6 +225,7 @@ class MBPO(ModelBasedMixin, SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfMBPO:
+        self._warn_if_only_random(total_timesteps, reset_num_timesteps)
         return super().learn(
             total_timesteps=total_timesteps,
             callback=self._with_model_callbacks(callback),
