@@ -41,10 +41,10 @@ def evaluate(agent, env_id: str, dtype: str | None, episodes: int, seed: int) ->
     for ep in range(episodes):
         agent.policy.reset_planner(seed)  # same planner random numbers for both precisions
         obs, _ = env.reset(seed=10_000 + seed + ep)
-        done, total = False, 0.0
+        done, total, state = False, 0.0, None
         while not done:
             t = time.process_time()
-            action, _ = agent.predict(obs, deterministic=True)
+            action, state = agent.predict(obs, state=state, deterministic=True)  # the state is the warm start
             cpu += time.process_time() - t
             obs, reward, terminated, truncated, _ = env.step(action)
             total += float(reward)

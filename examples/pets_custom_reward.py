@@ -41,9 +41,9 @@ def mean_angle_error(model, n_steps: int) -> float:
     """Mean |angle - 45 degrees| (in degrees) over the second half of an episode driven by the planner."""
     env = gym.make("Pendulum-v1")
     obs, _ = env.reset(seed=123)
-    errors = []
+    errors, state = [], None
     for step in range(n_steps):
-        action, _ = model.predict(obs, deterministic=True)
+        action, state = model.predict(obs, state=state, deterministic=True)  # the state is the planner's warm start
         obs, _, _, _, _ = env.step(action)
         angle = math.atan2(obs[1], obs[0])
         if step >= n_steps // 2:

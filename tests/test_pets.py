@@ -160,23 +160,31 @@ def test_plans_respect_asymmetric_bounds_and_warm_start():
     model = tiny(env=AsymmetricBoxEnv(), reward_fn=lambda obs, action, next_obs: action.sum(dim=-1),
                  planner_kwargs=dict(population_size=100, iterations=6))
     obs = np.zeros(2, np.float32)
-    action, _ = model.predict(obs, deterministic=True)
-    state = model.policy._predict_state
+    action, state = model.predict(obs, deterministic=True)
     assert len(state) == 1 and state.plans[0] is not None
     plan = state.plans[0].cpu().numpy()
     assert plan.shape == (5, 2)
     assert np.all(plan >= model.action_space.low) and np.all(plan <= model.action_space.high)
     # the reward grows with both action dimensions: the plan moves towards the upper bounds
     assert np.all(action > (model.action_space.low + model.action_space.high) / 2)
-    # the next call starts from the shifted plan: with the same random numbers, not the same result as a cold start
-    warm, _ = model.predict(obs, deterministic=True)
-    model.policy.reset_planner()
-    cold, _ = model.predict(obs, deterministic=True)
-    assert np.array_equal(cold, action) and not np.array_equal(warm, action)
+    # deterministic and state-less: repeatable (no hidden memory between calls)
+    for _ in range(2):
+        assert np.array_equal(model.predict(obs, deterministic=True)[0], action)
+    # the returned state warm-starts the next call from the shifted plan: not the cold result, and repeatable too,
+    # because the state passed in is not changed
+    plan_before = state.plans[0].clone()
+    warm, warm_state = model.predict(obs, state=state, deterministic=True)
+    assert not np.array_equal(warm, action)
+    assert np.array_equal(model.predict(obs, state=state, deterministic=True)[0], warm)
+    assert th.equal(state.plans[0], plan_before) and warm_state is not state
     # episode_start forgets the warm start of that row
-    model.predict(obs, deterministic=True)
-    again, _ = model.predict(obs, episode_start=np.array([True]), deterministic=True)
-    assert np.array_equal(again, cold)
+    again, _ = model.predict(obs, state=warm_state, episode_start=np.array([True]), deterministic=True)
+    assert np.array_equal(again, action)
+    with pytest.raises(ValueError, match="takes None or the state returned by the previous predict"):
+        model.predict(obs, state=(np.zeros(3),))
+    # stochastic state-less calls keep drawing fresh random numbers
+    draws = [model.predict(obs)[0] for _ in range(3)]
+    assert not all(np.array_equal(draws[0], d) for d in draws[1:])
 
 
 def test_multi_env_predict_plans_each_row():

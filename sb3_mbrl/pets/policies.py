@@ -4,6 +4,7 @@ The model-predictive-control policy of PETS: plans through the dynamics model it
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import time
 import warnings
@@ -118,6 +119,10 @@ class PlannerState:
     def _seed(self, row: int) -> int:
         return _row_seed(self.policy.planner_seed, self.stream, row)
 
+    def copy(self) -> PlannerState:
+        """An independent copy (plans, optimiser memory, generator states) for the same policy."""
+        return copy.deepcopy(self, memo={id(self.policy): self.policy})
+
     def reset(self, rows: Sequence[int] | np.ndarray | None = None) -> None:
         """Forget the warm start (and the optimisers' own memory) of ``rows`` (default: all), e.g. at episode starts."""
         for row in range(len(self)) if rows is None else rows:
@@ -153,14 +158,15 @@ class MPCPolicy(BasePolicy):
     elite indices travel with ``save``/``load``) and has no trainable parameters of its own. The model is fitted
     by :class:`sb3_mbrl.PETS`.
 
-    Warm-start memory: ``predict`` keeps one plan per row of the observation batch. Pass ``episode_start`` (as
-    ``evaluate_policy`` and ``EvalCallback`` do) to forget the plan of the rows whose episode starts, or call
-    :meth:`reset_planner`; a batch of another size starts afresh. ``PETS.learn`` plans in its own memory and with
-    its own random numbers, so evaluating during training does not change the training run.
-    ``deterministic=True`` seeds the planner's random numbers from ``planner_seed`` and the observation at each call:
-    the action is then a function of the observation and the warm-start plan only (identical for two policies with
-    the same weights and ``planner_seed``), and successive observations still get fresh random numbers. With
-    ``deterministic=False`` the random numbers run on from the seed.
+    Warm-start memory: ``predict`` returns it as its ``state`` (one plan per row of the observation batch, as SB3's
+    recurrent policies return their hidden state): pass it back at the next call (``evaluate_policy`` and
+    ``EvalCallback`` do) to start from the shifted plan; ``state=None`` plans from scratch, and ``episode_start``
+    forgets the plan of the rows whose episode starts; a batch of another size starts afresh. The state passed in is
+    never changed. ``PETS.learn`` plans in its own memory and with its own random numbers, so evaluating during
+    training does not change the training run. ``deterministic=True`` seeds the planner's random numbers from
+    ``planner_seed`` and the observation at each call: the action is then a function of the observation and the
+    state passed in only (the same ``(observation, state)`` gives the same action, also for two policies with the
+    same weights and ``planner_seed``). With ``deterministic=False`` the random numbers run on from the seed.
 
     :param observation_space: flat Box observation space
     :param action_space: bounded Box action space
@@ -348,33 +354,55 @@ class MPCPolicy(BasePolicy):
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         assert isinstance(observation, th.Tensor)
-        return self.plan(observation, self._predict_state, deterministic=deterministic)
+        state = getattr(self, "_call_state", None)  # set by predict(); forward() plans in the policy's own memory
+        return self.plan(observation, state if state is not None else self._predict_state, deterministic=deterministic)
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
 
-    def predict(
+    def predict(  # type: ignore[override]
         self,
         observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
+        state: PlannerState | None = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+    ) -> tuple[np.ndarray, PlannerState]:
         """
         Plan the action(s) for an observation or a batch of observations.
 
+        The warm start is the ``state``, as the hidden state of SB3's recurrent policies: pass back the state a call
+        returned (``evaluate_policy`` and ``EvalCallback`` do) to start the next optimisation from the shifted plan;
+        ``state=None`` plans from scratch. The state passed in is not changed, so with ``deterministic=True`` the same
+        ``(observation, state)`` always gives the same action.
+
         :param observation: the observation(s)
-        :param state: unused (the warm start lives in the policy; see the class docstring)
+        :param state: the warm-start memory returned by the previous call, or None (plan from scratch)
         :param episode_start: one flag per row: True forgets the warm-start plan of that row before planning (pass the
             previous step's ``dones``, as ``evaluate_policy`` does)
         :param deterministic: seed the planner's random numbers from ``planner_seed`` and the observation
-        :return: the action(s) and ``state``
+        :return: the action(s) and the new warm-start memory
         """
+        if state is None:
+            # no warm start; the random numbers run on between calls (deterministic=True reseeds them per observation)
+            self._predict_state.reset()
+            planner_state = self._predict_state
+        elif isinstance(state, PlannerState):
+            planner_state = state.copy()
+        else:
+            raise ValueError(
+                f"MPCPolicy.predict(state=...) takes None or the state returned by the previous predict() call, got "
+                f"{type(state).__name__}"
+            )
         if episode_start is not None:
             starts = np.asarray(episode_start, dtype=bool).reshape(-1)
-            if len(starts) == len(self._predict_state):
-                self._predict_state.reset(np.flatnonzero(starts))
-        return super().predict(observation, state, episode_start, deterministic)
+            if len(starts) == len(planner_state):
+                planner_state.reset(np.flatnonzero(starts))
+        self._call_state = planner_state
+        try:
+            actions, _ = super().predict(observation, None, episode_start, deterministic)
+        finally:
+            self._call_state = None
+        return actions, (planner_state.copy() if state is None else planner_state)
 
     def reset_planner(self, planner_seed: int | None = None) -> None:
         """
