@@ -10,8 +10,9 @@ Three pieces turn an off-policy agent into a Dyna-style model-based one:
    ``model_train_freq`` steps, then branch short imagined rollouts from real states with TD3's current actor
    (both run in ``on_rollout_end``, before each ``train()``; keep this order).
 
-Pendulum never terminates, so the model needs no termination function. Note: ``td3.save()`` does not save the
-hand-attached model (MBPO's ``save()`` does).
+Pendulum never terminates, so the model needs no termination function. To save the hand-attached model with the
+agent (as state dicts, as MBPO does), the TD3 class gets :class:`~sb3_mbrl.DynamicsModelSaveMixin` first in its bases;
+a plain ``TD3.save()`` would cloudpickle the whole model into the zip's JSON data.
 
     python examples/td3_with_model_blocks.py           # about 2 minutes on one CPU core
     python examples/td3_with_model_blocks.py --quick   # a smoke run (also: SB3_MBRL_QUICK=1)
@@ -25,9 +26,19 @@ import torch as th
 from stable_baselines3 import TD3
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_mbrl import EnsembleDynamicsModel, ImaginationCallback, ModelAugmentedReplayBuffer, ModelLearningCallback
+from sb3_mbrl import (
+    DynamicsModelSaveMixin,
+    EnsembleDynamicsModel,
+    ImaginationCallback,
+    ModelAugmentedReplayBuffer,
+    ModelLearningCallback,
+)
 
 QUICK = "--quick" in sys.argv or os.environ.get("SB3_MBRL_QUICK") == "1"
+
+
+class TD3WithModel(DynamicsModelSaveMixin, TD3):
+    """TD3 whose save()/load() keep the hand-attached dynamics model (weights, normalisers, optimiser)."""
 
 
 def random_return(env: gym.Env, n_episodes: int = 10) -> float:
@@ -47,7 +58,7 @@ def main() -> None:
     th.set_num_threads(1)
     n_timesteps, gradient_steps, hidden, model_epochs = (300, 1, (16,), 2) if QUICK else (4000, 5, (64, 64), 30)
     env = gym.make("Pendulum-v1")
-    td3 = TD3(
+    td3 = TD3WithModel(
         "MlpPolicy", env, learning_rate=1e-3, learning_starts=100 if QUICK else 500, gradient_steps=gradient_steps,
         policy_kwargs=dict(net_arch=[64, 64]), seed=0,
         # 1. the augmented buffer: 10% real, 90% imagined rows per batch
@@ -69,6 +80,12 @@ def main() -> None:
     print(f"TD3 + model blocks after {n_timesteps} steps: return {mean_return:.1f} +/- {std_return:.1f} "
           f"(random actions: {random_return(gym.make('Pendulum-v1')):.1f})")
     print(f"model fits: {td3._n_model_fits}; imagined transitions in the pool: {td3.replay_buffer.imagined_size}")
+    # the model travels with the agent: load and continue
+    td3.save("td3_with_model")
+    loaded = TD3WithModel.load("td3_with_model", env=gym.make("Pendulum-v1"))
+    print(f"loaded: dynamics model with {loaded.dynamics_model.n_members} members, "
+          f"elites {loaded.dynamics_model.elite_idx.tolist()}")
+    os.remove("td3_with_model.zip")
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.callbacks import ImaginationCallback, ModelLearningCallback
 from sb3_mbrl.common.diagnostics import DiagnosticsCallback
 from sb3_mbrl.common.envs import ModelEnv, ModelVecEnv
+from sb3_mbrl.common.model_based import DynamicsModelSaveMixin
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPredictionError, fit_dynamics_model
 from sb3_mbrl.dyna import DynaQ
 from sb3_mbrl.dyna_dqn import DynaDQN
@@ -26,6 +27,7 @@ __all__ = [
     "PETS",
     "MPCPolicy",
     "DiagnosticsCallback",
+    "DynamicsModelSaveMixin",
     "EnsembleDynamicsModel",
     "ImaginationCallback",
     "ModelAugmentedReplayBuffer",

@@ -1,5 +1,7 @@
 """Tests of the three MBPO blocks: augmented replay buffer, model-learning and imagination callbacks."""
 
+import zipfile
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -11,7 +13,15 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_mbrl import MBPO, EnsembleDynamicsModel, ImaginationCallback, ModelAugmentedReplayBuffer, ModelLearningCallback
+from sb3_mbrl import (
+    MBPO,
+    DynamicsModelSaveMixin,
+    EnsembleDynamicsModel,
+    ImaginationCallback,
+    ModelAugmentedReplayBuffer,
+    ModelLearningCallback,
+    tasks,
+)
 from sb3_mbrl.common.callbacks import rollout_length
 
 OBS = spaces.Box(-10, 10, (3,), np.float32)
@@ -205,6 +215,40 @@ def test_blocks_attached_to_td3_train_it():
     pool_obs = td3.replay_buffer.imagined.observations[: td3.replay_buffer.imagined_size]
     matches = (batch.observations.numpy()[:, None, :] == pool_obs[None]).all(-1).any(-1)
     assert matches.sum() >= 75 - 5  # 75 imagined rows (ties with real rows are negligible)
+
+
+class TD3WithModel(DynamicsModelSaveMixin, TD3):
+    pass
+
+
+def test_hand_attached_model_saved_as_state_dicts_and_continues(tmp_path):
+    td3 = TD3WithModel("MlpPolicy", "Pendulum-v1", learning_starts=100, gradient_steps=1, batch_size=32,
+                       policy_kwargs=dict(net_arch=[16]), replay_buffer_class=ModelAugmentedReplayBuffer,
+                       replay_buffer_kwargs=dict(real_ratio=0.5), seed=0)
+    td3.dynamics_model = EnsembleDynamicsModel(td3.observation_space, td3.action_space, n_members=3, n_elites=2,
+                                               hidden_sizes=(16,), reward_fn=tasks.pendulum_reward)
+    callbacks = [ModelLearningCallback(model_train_freq=100, fit_kwargs=dict(max_epochs=2)),
+                 ImaginationCallback(rollouts_per_step=2, rollout_schedule=(1, 1, 1, 1), epoch_length=100)]
+    td3.learn(200, callback=callbacks)
+    td3.save(tmp_path / "td3")
+    with zipfile.ZipFile(tmp_path / "td3.zip") as archive:
+        assert {"dynamics_model.pth", "dynamics_model.optimizer.pth"} <= set(archive.namelist())
+        data = archive.read("data").decode()
+    assert '"dynamics_model"' not in data  # not cloudpickled into the JSON data
+    loaded = TD3WithModel.load(tmp_path / "td3", env=gym.make("Pendulum-v1"))
+    old, new = td3.dynamics_model, loaded.dynamics_model
+    assert (new.n_members, new.n_elites, new.reward_fn) == (3, 2, tasks.pendulum_reward)
+    assert th.equal(new.elite_idx, old.elite_idx)
+    for (name, a), (_, b) in zip(old.state_dict().items(), new.state_dict().items(), strict=True):
+        assert th.equal(a, b), name
+    assert new.optimizer.state_dict()["state"].keys() == old.optimizer.state_dict()["state"].keys()
+    loaded.learn(100, callback=[ModelLearningCallback(model_train_freq=50, fit_kwargs=dict(max_epochs=1))],
+                 reset_num_timesteps=False)
+    assert loaded.num_timesteps == 300
+    # without a model attached, the mixin saves and loads as the host does
+    bare = TD3WithModel("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8]))
+    bare.save(tmp_path / "bare")
+    assert not hasattr(TD3WithModel.load(tmp_path / "bare"), "dynamics_model")
 
 
 def _rollout_chunks(rng: np.random.Generator, n: int, k: int):

@@ -231,3 +231,49 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()  # type: ignore[misc]
         return [*state_dicts, "dynamics_model", "dynamics_model.optimizer"], variables
+
+
+class DynamicsModelSaveMixin(ClearLoadErrorsMixin):
+    """
+    ``save()`` / ``load()`` for an SB3 algorithm whose ``dynamics_model`` was attached by hand (the blocks on TD3, TQC,
+    CrossQ, ...): the model's weights, normalisers, elites and optimiser go into the zip as state dicts, as MBPO's
+    do, instead of being cloudpickled into its JSON data, and ``load()`` rebuilds the model from its constructor
+    arguments before loading them. Put it first in the bases::
+
+        class TD3WithModel(DynamicsModelSaveMixin, TD3):
+            pass
+
+        td3 = TD3WithModel("MlpPolicy", env, replay_buffer_class=ModelAugmentedReplayBuffer)
+        td3.dynamics_model = EnsembleDynamicsModel(td3.observation_space, td3.action_space)
+        td3.learn(5_000, callback=[ModelLearningCallback(), ImaginationCallback()])
+        td3.save("td3_model")
+        td3 = TD3WithModel.load("td3_model")  # td3.dynamics_model is back
+
+    The model's reward and termination functions are saved with its constructor arguments (by reference for
+    module-level functions, as SB3 saves ``policy_kwargs``).
+    """
+
+    dynamics_model: EnsembleDynamicsModel
+
+    def save(self, *args: Any, **kwargs: Any) -> None:
+        model = getattr(self, "dynamics_model", None)
+        self._dynamics_model_init = (
+            {k: v for k, v in model.init_kwargs.items() if k != "device"} if isinstance(model, EnsembleDynamicsModel)
+            else None
+        )
+        super().save(*args, **kwargs)  # type: ignore[misc]
+
+    def _setup_model(self) -> None:
+        super()._setup_model()  # type: ignore[misc]
+        init = getattr(self, "_dynamics_model_init", None)
+        if init is not None:  # load(): the model is rebuilt here, its state dict is loaded next
+            self.dynamics_model = EnsembleDynamicsModel(**init, device=self.device)  # type: ignore[attr-defined]
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "dynamics_model"]  # type: ignore[misc]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()  # type: ignore[misc]
+        if isinstance(getattr(self, "dynamics_model", None), EnsembleDynamicsModel):
+            state_dicts = [*state_dicts, "dynamics_model", "dynamics_model.optimizer"]
+        return state_dicts, variables

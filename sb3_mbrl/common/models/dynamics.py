@@ -122,7 +122,11 @@ class EnsembleDynamicsModel(nn.Module):
         autocast_dtype: th.dtype | None = None,
         obs_preprocess: Callable[[th.Tensor], th.Tensor] | None = None,
     ) -> None:
+        # the constructor's arguments, so that a saved agent can rebuild the model before loading its state dict
+        # (DynamicsModelSaveMixin); taken first, before any other local exists
+        init_kwargs = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         super().__init__()
+        self.init_kwargs: dict[str, Any] = init_kwargs
         if autocast_dtype not in (None, th.float32, th.bfloat16, th.float16):
             raise ValueError(f"autocast_dtype must be None, torch.bfloat16 or torch.float16, got {autocast_dtype}")
         self.autocast_dtype = None if autocast_dtype == th.float32 else autocast_dtype
