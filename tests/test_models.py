@@ -220,6 +220,13 @@ def test_fit_caps_and_early_stopping(pendulum):
     metrics = model.fit(d["obs"][:1000], d["act"][:1000], d["next"][:1000], d["rew"][:1000], patience=1,
                         improvement_threshold=10.0)  # nothing can improve by 1000 %: stops after `patience` epochs
     assert metrics["epochs"] == 1
+    # min_steps: early stopping waits for 50 gradient steps (1000 rows, 800 trained on, batch 256: 4 steps an epoch)
+    metrics = model.fit(d["obs"][:1000], d["act"][:1000], d["next"][:1000], d["rew"][:1000], patience=1,
+                        improvement_threshold=10.0, min_steps=50)
+    assert metrics["train_steps"] == 52 and metrics["epochs"] == 13
+    # ... and the explicit caps still win over it
+    metrics = model.fit(d["obs"][:1000], d["act"][:1000], d["next"][:1000], d["rew"][:1000], min_steps=50, max_epochs=2)
+    assert metrics["epochs"] == 2
 
 
 def test_discrete_actions_one_hot_and_learned_termination():

@@ -43,6 +43,7 @@ def fit_dynamics_model(
     max_holdout: int = 5000,
     max_epochs: int | None = None,
     max_steps: int | None = None,
+    min_steps: int = 0,
     patience: int = 5,
     improvement_threshold: float = 0.01,
     max_time_s: float | None = None,
@@ -70,6 +71,10 @@ def fit_dynamics_model(
     :param max_holdout: cap on the number of holdout rows (MBPO: 5000)
     :param max_epochs: cap on epochs (None: until early stopping)
     :param max_steps: cap on gradient steps (None: no cap)
+    :param min_steps: gradient steps before early stopping may stop the fit (``max_epochs``, ``max_steps`` and
+        ``max_time_s`` still cap it). On a small buffer an epoch is only a few steps, so ``patience`` epochs alone can
+        end a fit after a few dozen steps with a badly fitted model (MBPO on Pendulum, 1,500 transitions: 6 epochs,
+        30 steps, holdout MSE 0.17 against 0.016 after 539 steps; benchmarks/README.md)
     :param patience: epochs without improvement before stopping
     :param improvement_threshold: relative holdout improvement that counts as progress
     :param max_time_s: wall-time cap in seconds
@@ -186,7 +191,7 @@ def fit_dynamics_model(
             since_improved = 0
         else:
             since_improved += 1
-        if since_improved >= patience:
+        if since_improved >= patience and steps >= min_steps:
             stop = True
         if max_epochs is not None and epochs >= max_epochs:
             stop = True
