@@ -384,6 +384,22 @@ def _yaml_entry(config: Path | str, env_id: str) -> dict[str, Any] | None:
     return entry if isinstance(entry, dict) else None
 
 
+def _check_yaml_entry(config: Path | str | None, env_id: str | None, algo: str) -> None:
+    """One line naming the fix when rl-zoo3 would fail with a KeyError: the YAML file has no entry for the env."""
+    if config is None or env_id is None or not str(config).endswith((".yml", ".yaml")) or not Path(config).is_file():
+        return
+    with open(config) as file:
+        entries = yaml.safe_load(file) or {}
+    if env_id not in entries and "default" not in entries:
+        known = ", ".join(k for k in entries if isinstance(k, str))
+        raise SystemExit(
+            f"sb3-mbrl: {config} has no entry for {env_id!r} (it has: {known}). Write your own YAML file with an entry "
+            f"for it (e.g. a copy of one of these, with your env id as the key; reward_fn/termination_fn can be import "
+            f"paths 'my_pkg.tasks:termination_fn') and pass it with: sb3-mbrl train --algo {algo} --env {env_id} "
+            "-conf my.yml"
+        )
+
+
 def _check_storage(storage: str) -> None:
     """rl-zoo3 opens ``--storage`` as an Optuna journal file when it ends in ``.log`` and passes anything else to
     Optuna as a database URL; a plain path with another suffix would fail deep inside SQLAlchemy."""
@@ -531,6 +547,7 @@ def train(argv: Sequence[str]) -> None:
     from rl_zoo3.train import train as zoo_train
 
     opts = _scan(full_argv)
+    _check_yaml_entry(opts.conf_file or _rl_zoo_config(opts.algo or "mbpo"), opts.env, opts.algo or "mbpo")
     optimizing = opts.optimize
     PINNED_HYPERPARAMS.clear()
     if optimizing:

@@ -132,3 +132,17 @@ def test_learn_below_learning_starts_warns():
     dqn = DynaDQN("MlpPolicy", "CartPole-v1", learning_starts=1000)
     with pytest.warns(UserWarning, match="learning_starts=1000"):
         dqn.learn(10)
+
+
+def test_registry_keys_accept_full_env_ids():
+    def my_termination(obs, action, next_obs):
+        return next_obs[:, 0] > 100.0
+
+    tasks.register_termination_fn("MyTestTask-v3", my_termination)
+    try:
+        assert tasks.get_termination_fn("MyTestTask-v0") is my_termination  # any version, as the built-in keys
+        assert tasks.get_termination_fn("MyTestTask") is my_termination
+    finally:
+        tasks._TERMINATION_FNS.pop("MyTestTask")
+    with pytest.raises(TypeError, match="fn must be a function"):
+        tasks.register_reward_fn("MyTestTask-v0", "not a function")

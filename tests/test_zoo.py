@@ -393,3 +393,10 @@ def test_model_metrics_in_tensorboard_from_the_cli(tmp_path):
     accumulator = EventAccumulator(str(event_dirs[0]))
     accumulator.Reload()
     assert {"model/holdout_mse", "model/rollout_length"} <= set(accumulator.Tags()["scalars"])
+
+
+def test_env_without_yaml_entry_gets_one_line_naming_the_fix(tmp_path):
+    config = tmp_path / "mine.yml"
+    config.write_text("Pendulum-v1:\n  n_timesteps: 100\n  policy: MlpPolicy\n")
+    with pytest.raises(SystemExit, match=r"has no entry for 'MountainCarContinuous-v0' \(it has: Pendulum-v1\).*-conf my.yml"):
+        zoo.train(["--algo", "mbpo", "--env", "MountainCarContinuous-v0", "-conf", str(config)])

@@ -52,19 +52,28 @@ def task_key(env_or_id: gym.Env | str | None) -> str | None:
     return re.sub(r"-v\d+$", "", env_id)
 
 
+def _registry_key(key: str, fn: object, what: str) -> str:
+    """A registry key from a task key or a full env id (``"MyEnv-v0"`` and ``"MyEnv"`` are the same task)."""
+    if not isinstance(key, str) or not key:
+        raise TypeError(f"register_{what}: the key must be an env id or task key string, got {key!r}")
+    if not callable(fn):
+        raise TypeError(f"register_{what}({key!r}, fn): fn must be a function, got {type(fn).__name__}")
+    return task_key(key)  # type: ignore[return-value]
+
+
 def register_termination_fn(key: str, fn: TerminationFn) -> None:
-    """Register (or replace) the known termination function of a task (key without version)."""
-    _TERMINATION_FNS[key] = fn
+    """Register (or replace) the known termination function of a task (an env id, with or without its version)."""
+    _TERMINATION_FNS[_registry_key(key, fn, "termination_fn")] = fn
 
 
 def register_reward_fn(key: str, fn: RewardFn) -> None:
-    """Register (or replace) the known reward function of a task (key without version)."""
-    _REWARD_FNS[key] = fn
+    """Register (or replace) the known reward function of a task (an env id, with or without its version)."""
+    _REWARD_FNS[_registry_key(key, fn, "reward_fn")] = fn
 
 
 def register_obs_preprocess(key: str, fn: ObsPreprocessFn) -> None:
-    """Register (or replace) the known model-input preprocessing of a task (key without version)."""
-    _OBS_PREPROCESS_FNS[key] = fn
+    """Register (or replace) the known model-input preprocessing of a task (an env id, with or without its version)."""
+    _OBS_PREPROCESS_FNS[_registry_key(key, fn, "obs_preprocess")] = fn
 
 
 def get_obs_preprocess(env_or_id: gym.Env | str | None) -> ObsPreprocessFn | None:
