@@ -365,3 +365,14 @@ def test_obs_preprocess_bad_input():
                               obs_preprocess=lambda obs: obs.sum(dim=-1))
     with pytest.raises(ValueError, match="termination_fn"):
         EnsembleDynamicsModel(space, BOX1, learn_termination=True, obs_preprocess=angle_as_sin_cos)
+
+
+def test_fit_signature_is_the_trainers():
+    import inspect
+
+    from sb3_mbrl.common.models import fit_dynamics_model
+
+    fit = list(inspect.signature(EnsembleDynamicsModel.fit).parameters)
+    trainer = list(inspect.signature(fit_dynamics_model).parameters)
+    assert fit[0] == "self" and trainer[0] == "model"
+    assert fit[1:] == trainer[1:]  # same arguments in the same order: nothing hidden behind **kwargs

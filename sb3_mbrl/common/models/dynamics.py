@@ -14,12 +14,14 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.utils import get_device
 from torch import nn
 from torch.nn import functional as F
 
 from sb3_mbrl.common.models.ensemble import EnsembleMLP
 from sb3_mbrl.common.models.normalizer import Normalizer
+from sb3_mbrl.common.models.trainer import fit_dynamics_model
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn, check_fn_output
 from sb3_mbrl.common.utils import check_model_based_spaces, fused_adam_supported
 
@@ -488,11 +490,39 @@ class EnsembleDynamicsModel(nn.Module):
 
     # ------------------------------------------------------------------ fitting
 
-    def fit(self, *args: Any, **kwargs: Any) -> dict[str, float]:
-        """Fit the model on transitions: see :func:`sb3_mbrl.common.models.trainer.fit_dynamics_model`."""
-        from sb3_mbrl.common.models.trainer import fit_dynamics_model
+    def fit(
+        self,
+        obs: th.Tensor | np.ndarray,
+        actions: th.Tensor | np.ndarray,
+        next_obs: th.Tensor | np.ndarray,
+        rewards: th.Tensor | np.ndarray | None = None,
+        terminations: th.Tensor | np.ndarray | None = None,
+        batch_size: int = 256,
+        holdout_ratio: float = 0.2,
+        max_holdout: int = 5000,
+        max_epochs: int | None = None,
+        max_steps: int | None = None,
+        min_steps: int = 0,
+        patience: int = 5,
+        improvement_threshold: float = 0.01,
+        max_time_s: float | None = None,
+        bootstrap: bool = True,
+        refit_normalizers: bool = True,
+        logger: Logger | None = None,
+        generator: th.Generator | None = None,
+    ) -> dict[str, float]:
+        """
+        Fit the model on transitions (warm-starting from its current weights): every argument is that of
+        :func:`sb3_mbrl.common.models.trainer.fit_dynamics_model`, which documents them.
 
-        return fit_dynamics_model(self, *args, **kwargs)
+        :return: the fit's metrics (``holdout_mse``, ``epochs``, ``train_steps``, ...)
+        """
+        return fit_dynamics_model(
+            self, obs, actions, next_obs, rewards, terminations, batch_size=batch_size, holdout_ratio=holdout_ratio,
+            max_holdout=max_holdout, max_epochs=max_epochs, max_steps=max_steps, min_steps=min_steps,
+            patience=patience, improvement_threshold=improvement_threshold, max_time_s=max_time_s,
+            bootstrap=bootstrap, refit_normalizers=refit_normalizers, logger=logger, generator=generator,
+        )
 
     @th.no_grad()
     def evaluate(
