@@ -17,7 +17,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import sb3_mbrl
 from sb3_mbrl import DynaQ
 from sb3_mbrl.common.envs import BlockingMaze, DynaMaze, ShortcutMaze, register_mazes
-from sb3_mbrl.dyna import PriorityQueue, TabularModel, TabularQPolicy
+from sb3_mbrl.dyna_q import PriorityQueue, TabularModel, TabularQPolicy
 
 UP, DOWN, RIGHT, LEFT = range(4)
 

@@ -11,8 +11,8 @@ from stable_baselines3.common.utils import LinearSchedule, is_vectorized_observa
 
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
 from sb3_mbrl.common.utils import check_finite_transition, check_model_based_spaces
-from sb3_mbrl.dyna.policies import TabularQPolicy
-from sb3_mbrl.dyna.tabular_model import PriorityQueue, TabularModel
+from sb3_mbrl.dyna_q.policies import TabularQPolicy
+from sb3_mbrl.dyna_q.tabular_model import PriorityQueue, TabularModel
 
 SelfDynaQ = TypeVar("SelfDynaQ", bound="DynaQ")
 
