@@ -10,8 +10,8 @@ from sb3_mbrl.common.diagnostics import DiagnosticsCallback
 from sb3_mbrl.common.envs import ModelEnv, ModelVecEnv
 from sb3_mbrl.common.model_based import DynamicsModelSaveMixin
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPredictionError, fit_dynamics_model
-from sb3_mbrl.dyna_q import DynaQ
 from sb3_mbrl.dyna_dqn import DynaDQN
+from sb3_mbrl.dyna_q import DynaQ
 from sb3_mbrl.mbpo import MBPO
 from sb3_mbrl.pets import PETS, MPCPolicy
 
