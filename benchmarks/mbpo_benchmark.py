@@ -89,12 +89,18 @@ def run_one(
         callback = DiagnosticsCallback(diagnostics_freq=eval_every, seed=seed)
     eval_env = gym.make(env_id)
     eval_env.reset(seed=10_000 + seed)
-    curve, wall, cpu = [], [], []
+    curve, wall, cpu, episodes = [], [], [], []
     start, cpu_start = time.perf_counter(), time.process_time()
     while model.num_timesteps < steps:
         model.learn(eval_every, reset_num_timesteps=model.num_timesteps == 0, callback=callback)
-        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True, warn=False)
-        curve.append([model.num_timesteps, float(mean), float(std)])
+        returns, lengths = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True, warn=False,
+                                           return_episode_rewards=True)
+        mean, std = float(np.mean(returns)), float(np.std(returns))
+        curve.append([model.num_timesteps, mean, std])
+        if diagnostics:  # rl-zoo3's evaluations.npz next to progress.csv: `sb3-mbrl plot diagnose <run>` draws both
+            episodes.append((returns, lengths))
+            np.savez(out.with_suffix("") / "evaluations.npz", timesteps=np.array([c[0] for c in curve]),
+                     results=np.array([r for r, _ in episodes]), ep_lengths=np.array([n for _, n in episodes]))
         wall.append(time.perf_counter() - start)
         cpu.append(time.process_time() - cpu_start)
         print(f"{algo} seed {seed} step {model.num_timesteps}: {mean:.1f} ({wall[-1]:.0f} s)", flush=True)
@@ -172,6 +178,23 @@ def report(env_id: str, threshold: float | None, floor: float | None, command: s
     (RESULTS / f"mbpo_{name}.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps({a: {k: v for k, v in s.items() if k != "median_curve"} for a, s in summary["algos"].items()},
                      indent=1))
+    diagnose_runs(folder, runs)
+
+
+def diagnose_runs(folder: Path, runs: list[dict]) -> None:
+    """``sb3-mbrl plot diagnose`` of every run logged with --diagnostics: ``<algo>_seed<k>/diagnostics.png``."""
+    from sb3_mbrl.plots import plot_run_diagnostics
+
+    for r in runs:
+        run_dir = folder / f"{r['algo']}_seed{r['seed']}"
+        if not (run_dir / "progress.csv").is_file():
+            continue
+        if not (run_dir / "evaluations.npz").is_file():
+            # runs from before the npz was written: the JSON's evaluation means, one value per evaluation
+            curve = np.array(r["curve"])
+            np.savez(run_dir / "evaluations.npz", timesteps=curve[:, 0].astype(np.int64), results=curve[:, 1:2],
+                     ep_lengths=np.zeros((len(curve), 1), dtype=np.int64))
+        plot_run_diagnostics(str(run_dir), str(run_dir / "diagnostics.png"))
 
 
 def main() -> None:
