@@ -378,9 +378,9 @@ def plot_run_diagnostics(run_folder: str, output: str | None = None) -> dict[str
         ax.set_title(title)
         ax.set_ylabel(ylabel)
         panels.append((ax, any(found)))
-    for ax, found in panels:
+    for ax, has_curve in panels:
         ax.grid(alpha=0.3)
-        if found:
+        if has_curve:
             ax.legend(fontsize=8)
         else:
             ax.text(0.5, 0.5, "no data in this run", ha="center", va="center", transform=ax.transAxes)

@@ -9,7 +9,7 @@ DQN's batches without touching their training code (SB3's ``HerReplayBuffer`` is
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -306,7 +306,7 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
         if len(parts) == 1:
             return parts[0]
         fields = 6 if self._with_discounts else 5
-        return ReplayBufferSamples(*(th.cat([p[i] for p in parts], dim=0) for i in range(fields)))
+        return ReplayBufferSamples(*(th.cat([cast(th.Tensor, p[i]) for p in parts], dim=0) for i in range(fields)))
 
     def sample_real(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:
         """
@@ -335,15 +335,15 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
     def _sample_imagined(self, n: int, env: VecNormalize | None) -> ReplayBufferSamples:
         idx = np.random.randint(0, self.imagined.size, size=n)
         im = self.imagined
-        data = (
-            self._normalize_obs(im.observations[idx], env),
+        data = (  # flat observations (a ReplayBuffer, not a DictReplayBuffer)
+            cast(np.ndarray, self._normalize_obs(im.observations[idx], env)),
             im.actions[idx],
-            self._normalize_obs(im.next_observations[idx], env),
+            cast(np.ndarray, self._normalize_obs(im.next_observations[idx], env)),
             im.dones[idx].reshape(-1, 1),
             self._normalize_reward(im.rewards[idx].reshape(-1, 1), env),
         )
         if not self._with_discounts:
             return ReplayBufferSamples(*tuple(map(self.to_torch, data)))
         discounts = im.discounts[idx].reshape(-1, 1)
-        discounts = np.where(np.isnan(discounts), np.float32(self.gamma), discounts)  # type: ignore[arg-type]
+        discounts = np.where(np.isnan(discounts), np.float32(self.gamma), discounts)
         return ReplayBufferSamples(*tuple(map(self.to_torch, (*data, discounts))))

@@ -108,7 +108,7 @@ class ModelLearningCallback(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
-        algo = self.model
+        algo: Any = self.model  # any SB3 algorithm with a dynamics_model: the fit counters are kept on it
         dynamics_model = _dynamics_model(algo)
         buffer = _augmented_buffer(algo)
         starts = algo.learning_starts if self.learning_starts is None else self.learning_starts
@@ -251,11 +251,12 @@ class ImaginationCallback(BaseCallback):
 
         :return: the number of imagined transitions added
         """
-        algo = self.model
+        algo: Any = self.model  # any SB3 algorithm with a dynamics_model: the dropped-batch counter is kept on it
         buffer = _augmented_buffer(algo)
         dynamics_model = _dynamics_model(algo)
         k = self.current_rollout_length()
         buffer.resize_imagined(self.rollouts_per_step * self.epoch_length * k * self.model_retain_epochs)
+        assert self.policy_fn is not None  # set in _init_callback
         act = self.policy_fn(algo)
         vec_normalize = algo.get_vec_normalize_env()
         # the env step of the fit that made this model, stored with each row (the pool's age, see diagnostics)
@@ -317,10 +318,14 @@ class ImaginationCallback(BaseCallback):
             n_terminated += int(done.sum())
             obs = next_obs[~done]
         if self.n_steps > 1:
-            chunks = self._n_step_rows(chunks, float(self.model.gamma))
+            host: Any = self.model  # its gamma was checked in _init_callback
+            chunks = self._n_step_rows(chunks, float(host.gamma))
         total = 0
         for chunk in chunks:
-            buffer.add_imagined(*chunk, fit_step=fit_step)
+            # (obs, actions, next_obs, reward, done), and the discount of n-step rows
+            obs_c, actions_c, next_obs_c, reward_c, done_c, *discounts = chunk
+            buffer.add_imagined(obs_c, actions_c, next_obs_c, reward_c, done_c, discounts[0] if discounts else None,
+                                fit_step=fit_step)
             total += len(chunk[0])
         return total, n_terminated
 
@@ -339,7 +344,7 @@ class ImaginationCallback(BaseCallback):
         for t in range(k):
             alive = chunks[t][4] < 0.5
             nxt.append(np.where(alive, np.cumsum(alive) - 1, -1))
-        out = []
+        out: list[tuple[np.ndarray, ...]] = []
         for t in range(k):
             obs, actions, next_obs, reward, done = chunks[t]
             ret = reward.astype(np.float64).copy()

@@ -25,6 +25,7 @@ import random
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
@@ -32,6 +33,7 @@ import torch as th
 from stable_baselines3 import DQN, SAC, TD3
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import CSVOutputFormat
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize, unwrap_vec_normalize
 from torch.nn import functional as F
@@ -139,6 +141,8 @@ class DiagnosticsCallback(BaseCallback):
     :param verbose: verbosity level (1: print a summary line per run)
     """
 
+    model: OffPolicyAlgorithm  # the host (MBPO, DynaDQN, SAC, TD3, DQN, ...)
+
     def __init__(
         self,
         diagnostics_freq: int = 2_000,
@@ -198,7 +202,8 @@ class DiagnosticsCallback(BaseCallback):
         if self.env_fn is not None:
             env = self.env_fn()
         else:
-            spec = algo.get_env().get_attr("spec", indices=[0])[0] if algo.get_env() is not None else None
+            train_env = algo.get_env()
+            spec = train_env.get_attr("spec", indices=[0])[0] if train_env is not None else None
             if spec is None:
                 raise ValueError(
                     "DiagnosticsCallback cannot rebuild the training env (it has no gymnasium spec): pass "
@@ -229,14 +234,18 @@ class DiagnosticsCallback(BaseCallback):
         if path == "auto":
             path = None
             with contextlib.suppress(AttributeError, IndexError):
-                writer = self.model.get_env().get_attr("results_writer", indices=[0])[0]  # rl-zoo3's Monitor file
+                train_env = self.model.get_env()
+                # rl-zoo3's Monitor file
+                writer = train_env.get_attr("results_writer", indices=[0])[0] if train_env is not None else None
                 if writer is not None:
                     path = os.path.join(os.path.dirname(os.path.abspath(writer.file_handler.name)), "progress.csv")
-            if path is None and self.logger.get_dir() is not None:
-                path = os.path.join(self.logger.get_dir(), "progress.csv")
+            log_dir = self.logger.get_dir()
+            if path is None and log_dir is not None:
+                path = os.path.join(log_dir, "progress.csv")
             if path is None:
                 warnings.warn("DiagnosticsCallback(progress_csv='auto') found no run folder: no progress.csv is written")
                 return
+        assert path is not None  # called only with progress_csv set
         directory = os.path.dirname(path)
         if directory:
             os.makedirs(directory, exist_ok=True)
@@ -313,7 +322,7 @@ class DiagnosticsCallback(BaseCallback):
         """Raw observations as the policy and critic see them (normalised with the training VecNormalize)."""
         vec_normalize = self.model.get_vec_normalize_env()
         obs = vec_normalize.normalize_obs(raw_obs) if vec_normalize is not None else raw_obs
-        return self.model.policy.obs_to_tensor(np.asarray(obs, dtype=np.float32))[0]
+        return cast(th.Tensor, self.model.policy.obs_to_tensor(np.asarray(obs, dtype=np.float32))[0])  # flat Box obs
 
     def _reward_scale(self) -> float:
         """Factor from the agent's (possibly VecNormalize-scaled) reward units to raw return units."""
@@ -350,7 +359,7 @@ class DiagnosticsCallback(BaseCallback):
 
     def _log_prob(self, obs: th.Tensor, actions: np.ndarray) -> th.Tensor:
         """SAC's log pi(a|s) of given buffer-space actions (the tanh-squashed Gaussian's density)."""
-        actor = self.model.actor
+        actor = cast(SAC, self.model).actor  # only called for a SAC host
         mean_actions, log_std, kwargs = actor.get_action_dist_params(obs)
         dist = actor.action_dist.proba_distribution(mean_actions, log_std, **kwargs)
         return dist.log_prob(th.as_tensor(np.asarray(actions, dtype=np.float32), device=obs.device))
@@ -417,7 +426,7 @@ class DiagnosticsCallback(BaseCallback):
             rmse, _ = k_step_errors(dynamics_model, trajectories, self.k_steps)
             states = np.concatenate([t.states[:-1] for t in trajectories])
             actions = np.concatenate([t.actions for t in trajectories])
-            rewards = np.concatenate([t.rewards for t in trajectories])  # type: ignore[misc]
+            rewards = np.concatenate([t.rewards for t in trajectories])
             sample = dynamics_model.sample(states, actions, propagation="mean", return_disagreement=True)
         except ModelPredictionError:
             return {"model_nan": 1.0}
@@ -444,8 +453,9 @@ class DiagnosticsCallback(BaseCallback):
         ent_coef = self._ent_coef()
         if ent_coef is not None:
             metrics["ent_coef"] = float(ent_coef.item())
-            if algo.ent_coef_optimizer is not None:
-                metrics["target_entropy"] = float(algo.target_entropy)
+            sac = cast(SAC, algo)  # _ent_coef() is None unless the host is a SAC
+            if sac.ent_coef_optimizer is not None:
+                metrics["target_entropy"] = float(sac.target_entropy)
         if buffer is None or buffer.size() == 0:
             return metrics
         env = algo.get_vec_normalize_env()
@@ -454,7 +464,7 @@ class DiagnosticsCallback(BaseCallback):
         else:
             real = buffer.sample(self.batch_size, env=env)
         if ent_coef is not None:
-            _, log_prob = algo.actor.action_log_prob(real.observations)
+            _, log_prob = cast(SAC, algo).actor.action_log_prob(real.observations)
             metrics["entropy"] = float(-log_prob.mean().item())
         loss = self._critic_loss(real)
         if loss is not None:
@@ -476,6 +486,7 @@ class DiagnosticsCallback(BaseCallback):
             return float(F.smooth_l1_loss(current, target).item())
         if isinstance(algo, SAC):
             ent_coef = self._ent_coef()
+            assert ent_coef is not None  # a SAC host
             next_actions, next_log_prob = algo.actor.action_log_prob(data.next_observations)
             next_q = th.cat(algo.critic_target(data.next_observations, next_actions), dim=1)
             next_q = next_q.min(dim=1, keepdim=True).values - ent_coef * next_log_prob.reshape(-1, 1)

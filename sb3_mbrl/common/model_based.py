@@ -128,17 +128,18 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         self.reward_fn = resolve_callable(reward_fn, "reward_fn")
         self.learn_termination = learn_termination
         self.imagined_n_steps = imagined_n_steps
-        self._task_key = vec_env_task_key(self.env)  # saved, so load() without an env still finds the task
+        # saved, so load() without an env still finds the task
+        self._task_key = vec_env_task_key(self.env)  # type: ignore[attr-defined]
 
     def _setup_model(self) -> None:
         # fused Adam for the agent's networks where available: the same steps, less time per update
-        self.policy_kwargs = with_fused_adam(self.policy_kwargs, self.device)
+        self.policy_kwargs = with_fused_adam(self.policy_kwargs, self.device)  # type: ignore[has-type, attr-defined]
         with warnings.catch_warnings():
             # SB3 warns that n_steps > 1 is ignored with a custom buffer class: ours gets n_steps in its kwargs
             warnings.filterwarnings("ignore", message=r"`n_steps=\d+` is ignored because a custom")
             super()._setup_model()  # type: ignore[misc]
         fn, learn_termination, source = resolve_termination(
-            self.env, self._task_key, self.termination_fn, self.learn_termination
+            self.env, self._task_key, self.termination_fn, self.learn_termination  # type: ignore[attr-defined]
         )
         self.learn_termination = learn_termination  # saved resolved, so load() rebuilds the same heads
         if self.rollout_schedule is None or self.imagined_n_steps is None:  # saved resolved too
@@ -149,13 +150,13 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
                 self.imagined_n_steps = int(n_steps)
         self.termination_source = source  # printed at the first learn() (not at every load())
         self.dynamics_model = EnsembleDynamicsModel(
-            self.observation_space,
-            self.action_space,
+            self.observation_space,  # type: ignore[attr-defined]
+            self.action_space,  # type: ignore[attr-defined]
             **self.model_kwargs,
             learn_termination=learn_termination,
-            termination_fn=BufferActionAdapter(fn, self.action_space) if fn is not None else None,
-            reward_fn=BufferActionAdapter(self.reward_fn, self.action_space) if self.reward_fn is not None else None,
-            device=self.device,
+            termination_fn=BufferActionAdapter(fn, self.action_space) if fn is not None else None,  # type: ignore[attr-defined]
+            reward_fn=BufferActionAdapter(self.reward_fn, self.action_space) if self.reward_fn is not None else None,  # type: ignore[attr-defined]
+            device=self.device,  # type: ignore[attr-defined]
         )
 
     def _auto_imagination(self, learned_termination: bool) -> tuple[tuple[float, ...], int]:
@@ -184,12 +185,13 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
 
     def model_callbacks(self) -> list[BaseCallback]:
         """The model-based schedule, as SB3 callbacks run before every ``train()``."""
+        assert self.rollout_schedule is not None and self.imagined_n_steps is not None  # resolved in _setup_model
         return [
             # 1. every `model_train_freq` env steps: fit the ensemble on the whole real buffer
             ModelLearningCallback(
                 model_train_freq=self.model_train_freq,
                 fit_kwargs=dict(self.model_fit_kwargs),
-                verbose=self.verbose,
+                verbose=self.verbose,  # type: ignore[attr-defined]
             ),
             # 2. after each fit: branch `rollouts_per_step * (steps since the last fit)` rollouts of length k(epoch)
             #    from real states with the current policy (epsilon-greedy for DQN-like hosts)
@@ -200,7 +202,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
                 model_retain_epochs=self.model_retain_epochs,
                 rollout_batch_size=self.rollout_batch_size,
                 n_steps=self.imagined_n_steps,
-                verbose=self.verbose,
+                verbose=self.verbose,  # type: ignore[attr-defined]
             ),
         ]
         # 3. the host's train() samples `real_ratio` real / rest imagined from ModelAugmentedReplayBuffer.sample()

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -61,11 +61,11 @@ def collect_trajectories(
     vec_normalize = unwrap_vec_normalize(env)
 
     def raw(obs: np.ndarray) -> np.ndarray:
-        return vec_normalize.get_original_obs() if vec_normalize is not None else obs
+        return cast(np.ndarray, vec_normalize.get_original_obs()) if vec_normalize is not None else obs  # flat Box obs
 
     def raw_terminal(obs: np.ndarray) -> np.ndarray:
         # VecNormalize normalises the terminal observation it puts in the info dict
-        return vec_normalize.unnormalize_obs(obs) if vec_normalize is not None else obs
+        return cast(np.ndarray, vec_normalize.unnormalize_obs(obs)) if vec_normalize is not None else obs
 
     trajectories = []
     obs = env.reset()

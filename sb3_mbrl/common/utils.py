@@ -6,7 +6,7 @@ supported spaces (at construction) and of finite training data (at collection).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
@@ -42,8 +42,9 @@ class BufferActionAdapter:
         self.fn = fn
         self.scale = isinstance(action_space, spaces.Box) and bool(np.all(np.isfinite(action_space.low)))
         if self.scale:
-            self.low = th.as_tensor(action_space.low, dtype=th.float32)
-            self.high = th.as_tensor(action_space.high, dtype=th.float32)
+            box = cast(spaces.Box, action_space)
+            self.low = th.as_tensor(box.low, dtype=th.float32)
+            self.high = th.as_tensor(box.high, dtype=th.float32)
 
     def __call__(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
         if self.scale:

@@ -11,6 +11,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.dqn import DQN
 from stable_baselines3.dqn.policies import DQNPolicy, MlpPolicy
 
+from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.model_based import ModelBasedMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import check_model_based_spaces
@@ -135,6 +136,7 @@ class DynaDQN(ModelBasedMixin, DQN):
     # model_kwargs / model_fit_kwargs defaults (a user's keys are merged over them)
     MODEL_DEFAULTS: ClassVar[dict[str, Any]] = dict(n_members=5, n_elites=3, hidden_sizes=(64, 64), termination_pos_weight=5.0)
     MODEL_FIT_DEFAULTS: ClassVar[dict[str, Any]] = dict(max_steps=1000)
+    replay_buffer: ModelAugmentedReplayBuffer  # as ModelBasedMixin declares it (SB3: ReplayBuffer | None)
 
     def __init__(
         self,

@@ -1,9 +1,10 @@
 import sys
 import time
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, cast
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
@@ -75,6 +76,10 @@ class DynaQ(ClearLoadErrorsMixin, BaseAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"TabularQPolicy": TabularQPolicy}
     policy: TabularQPolicy
+    policy_class: type[TabularQPolicy]
+    # checked in _check_env_spaces (check_model_based_spaces, kind="tabular")
+    observation_space: spaces.Discrete
+    action_space: spaces.Discrete
 
     def __init__(
         self,
@@ -255,7 +260,7 @@ class DynaQ(ClearLoadErrorsMixin, BaseAlgorithm):
             queue.push((state, action), priority)
         n_updates = 0
         while n_updates < self.n_planning_steps and len(queue) > 0:
-            (state, action), _ = queue.pop()
+            (state, action), _ = cast(tuple[tuple[int, int], float], queue.pop())
             q_table[state, action] += alpha * (self._expected_target(q_table, state, action) - q_table[state, action])
             n_updates += 1
             for pred_state, pred_action in model.predecessors[state]:
@@ -322,6 +327,7 @@ class DynaQ(ClearLoadErrorsMixin, BaseAlgorithm):
             state = int(self._last_obs[0])  # type: ignore[index]
             action = self._select_action(self.q_table, state)
             new_obs, rewards, dones, infos = self.env.step(np.array([action]))
+            new_obs = cast(np.ndarray, new_obs)  # Discrete observations: an array of state indices
             self.num_timesteps += 1
             self._update_info_buffer(infos, dones)
             self._last_obs = new_obs

@@ -1,10 +1,11 @@
 """Policies for tabular Dyna."""
 
-from typing import Any
+from typing import Any, cast
 
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import PyTorchObs
 
 
 class TabularQPolicy(BasePolicy):
@@ -34,7 +35,8 @@ class TabularQPolicy(BasePolicy):
                 raise ValueError(f"TabularQPolicy needs a Discrete {name} space starting at 0, got {space}")
         super().__init__(observation_space, action_space)
         self.initial_q_value = initial_q_value
-        n_states, n_actions = int(observation_space.n), int(action_space.n)
+        n_states = int(cast(spaces.Discrete, observation_space).n)  # both checked above
+        n_actions = int(cast(spaces.Discrete, action_space).n)
         self.register_buffer("q_table", th.full((n_states, n_actions), float(initial_q_value), dtype=th.float64))
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -47,7 +49,7 @@ class TabularQPolicy(BasePolicy):
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
 
-    def _predict(self, observation: th.Tensor, deterministic: bool = False) -> th.Tensor:
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         """
         Greedy action(s) for a batch of states.
 
@@ -56,7 +58,7 @@ class TabularQPolicy(BasePolicy):
             or are broken at random with torch's generator (``False``, as in the algorithm's training policy)
         :return: Batch of actions
         """
-        q_values = self.q_table[observation.long().reshape(-1)]
+        q_values = self.q_table[cast(th.Tensor, observation).long().reshape(-1)]  # Discrete observations: no dict
         if deterministic:
             return q_values.argmax(dim=1)
         is_max = q_values == q_values.max(dim=1, keepdim=True).values

@@ -176,7 +176,7 @@ class PriorityQueue:
     order they were pushed, so runs are reproducible.
     """
 
-    def __init__(self):
+    def __init__(self) -> None:
         # Entries (-priority, insertion number, key); entries overtaken by a higher priority stay in the heap and
         # are skipped when popped
         self._heap: list[tuple[float, int, Hashable]] = []

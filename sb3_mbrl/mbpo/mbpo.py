@@ -10,8 +10,9 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.sac import SAC
-from stable_baselines3.sac.policies import MlpPolicy
+from stable_baselines3.sac.policies import MlpPolicy, SACPolicy
 
+from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.model_based import ModelBasedMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import check_model_based_spaces
@@ -114,10 +115,11 @@ class MBPO(ModelBasedMixin, SAC):
     # defaults are MBPO's
     MODEL_DEFAULTS: ClassVar[dict[str, Any]] = {}
     MODEL_FIT_DEFAULTS: ClassVar[dict[str, Any]] = {}
+    replay_buffer: ModelAugmentedReplayBuffer  # as ModelBasedMixin declares it (SB3: ReplayBuffer | None)
 
     def __init__(
         self,
-        policy: str | type[BasePolicy],
+        policy: str | type[SACPolicy],
         env: GymEnv | str,
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,

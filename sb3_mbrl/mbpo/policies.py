@@ -10,7 +10,8 @@ Q-networks one after another. :class:`EnsembleContinuousCritic` holds the ``n_cr
 from __future__ import annotations
 
 import math
-from typing import Any
+from collections.abc import Iterable
+from typing import Any, cast
 
 import torch as th
 from gymnasium import spaces
@@ -62,7 +63,7 @@ class EnsembleContinuousCritic(BaseModel):
         self.n_critics = n_critics
         sizes = [features_dim + get_action_dim(self.action_space), *net_arch, 1]
         self.q_layers = nn.ModuleList(EnsembleLinear(n_critics, sizes[i], sizes[i + 1]) for i in range(len(sizes) - 1))
-        for layer in self.q_layers:  # nn.Linear's default initialisation, as SB3's critics
+        for layer in cast(Iterable[EnsembleLinear], self.q_layers):  # nn.Linear's default initialisation, as SB3's critics
             bound = 1.0 / math.sqrt(layer.in_features)
             nn.init.kaiming_uniform_(layer.weight.transpose(1, 2), a=math.sqrt(5))
             nn.init.uniform_(layer.bias, -bound, bound)
@@ -113,7 +114,10 @@ class EnsembleCriticSACPolicy(SACPolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         return {**super()._get_constructor_parameters(), "critic_layer_norm": self.critic_layer_norm}
 
-    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleContinuousCritic:
+    # SB3 types SAC's critic as ContinuousCritic; EnsembleContinuousCritic is a drop-in, not a subclass
+    def make_critic(  # type: ignore[override]
+        self, features_extractor: BaseFeaturesExtractor | None = None
+    ) -> EnsembleContinuousCritic:
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
         return EnsembleContinuousCritic(**critic_kwargs, layer_norm=self.critic_layer_norm).to(self.device)
 

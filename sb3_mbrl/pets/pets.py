@@ -5,10 +5,11 @@ import pathlib
 import sys
 import time
 import warnings
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, cast
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
@@ -116,7 +117,9 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     MODEL_DEFAULTS: ClassVar[dict[str, Any]] = dict(learning_rate=7.5e-4, obs_preprocess="auto")
     MODEL_FIT_DEFAULTS: ClassVar[dict[str, Any]] = dict(max_epochs=25, patience=25)
     policy: MPCPolicy
+    policy_class: type[MPCPolicy]
     replay_buffer: ReplayBuffer
+    action_space: spaces.Box  # checked by check_model_based_spaces(kind="continuous")
 
     def __init__(
         self,
@@ -205,7 +208,9 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         self.set_random_seed(self.seed)
         if self._planner_seed is None:
             # without a seed, a random one (saved with the agent, so that a loaded agent plans alike)
-            self._planner_seed = self.seed if self.seed is not None else int(np.random.SeedSequence().entropy % 2**62)
+            self._planner_seed = (  # SeedSequence() draws an int entropy from the OS
+                self.seed if self.seed is not None else int(cast(int, np.random.SeedSequence().entropy) % 2**62)
+            )
 
         reward_fn = self.reward_fn if self.reward_fn is not None else tasks.get_reward_fn(self._task_key)
         learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
@@ -327,7 +332,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
                 break
             # 2. store the transition (the real last observation of an episode, not the reset one)
             self._update_info_buffer(infos, dones)
-            self._store_transition(actions, new_obs, rewards, dones, infos)
+            self._store_transition(actions, cast(np.ndarray, new_obs), rewards, dones, infos)  # flat Box obs
             self._episode_num += int(np.sum(dones))
             # 3. fit the model: first after `learning_starts` steps, then every `model_train_freq` steps or episode
             if self._fit_due(dones):

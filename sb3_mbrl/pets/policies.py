@@ -9,7 +9,7 @@ import hashlib
 import time
 import warnings
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import torch as th
@@ -195,6 +195,7 @@ class MPCPolicy(BasePolicy):
     """
 
     dynamics_model: EnsembleDynamicsModel
+    _call_state: PlannerState | None  # set by predict() for the duration of the call
     # model_kwargs defaults (a user's keys are merged over them): mbrl-lib's PETS learning rate
     MODEL_DEFAULTS: ClassVar[dict[str, Any]] = dict(learning_rate=7.5e-4)
 
@@ -266,8 +267,9 @@ class MPCPolicy(BasePolicy):
             reward_fn=reward_fn,
             device=self._device,
         )
-        self.action_low = th.as_tensor(action_space.low, dtype=th.float32, device=self._device).reshape(-1)
-        self.action_high = th.as_tensor(action_space.high, dtype=th.float32, device=self._device).reshape(-1)
+        box = cast(spaces.Box, action_space)  # checked by check_box_action_space
+        self.action_low = th.as_tensor(box.low, dtype=th.float32, device=self._device).reshape(-1)
+        self.action_high = th.as_tensor(box.high, dtype=th.float32, device=self._device).reshape(-1)
         try:  # build one optimiser now: bad planner_kwargs fail at construction, not at the first action
             self.make_optimizer(None)
         except TypeError as err:

@@ -15,7 +15,7 @@ For the changing mazes the step counter runs across episodes (``reset()`` does n
 the maze after a number of *total* time steps. ``total_steps`` exposes the counter.
 """
 
-from typing import Any, ClassVar
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -59,7 +59,7 @@ class GridMaze(gym.Env):
         "rgb_array" (an image, 16 pixels per cell; SB3 asks for it when it makes an env from its id)
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["ansi", "human", "rgb_array"], "render_fps": 4}
+    metadata: dict[str, Any] = {"render_modes": ["ansi", "human", "rgb_array"], "render_fps": 4}
 
     def __init__(
         self,
@@ -84,22 +84,22 @@ class GridMaze(gym.Env):
         self.change_step = change_step
         self.render_mode = render_mode
         self.n_rows, self.n_cols = self._walls.shape
-        self.observation_space = spaces.Discrete(self.n_rows * self.n_cols)
-        self.action_space = spaces.Discrete(len(_MOVES))
+        self.observation_space: spaces.Discrete = spaces.Discrete(self.n_rows * self.n_cols)
+        self.action_space: spaces.Discrete = spaces.Discrete(len(_MOVES))
         self.total_steps = 0
         self._position = self.start
 
     @property
     def walls(self) -> np.ndarray:
         """Boolean array of the walls currently in place."""
-        if self._changed_walls is not None and self.total_steps >= self.change_step:
+        if self._changed_walls is not None and self.total_steps >= cast(int, self.change_step):
             return self._changed_walls
         return self._walls
 
     @property
     def changed(self) -> bool:
         """Whether the maze has switched to its changed layout."""
-        return self._changed_walls is not None and self.total_steps >= self.change_step
+        return self._changed_walls is not None and self.total_steps >= cast(int, self.change_step)
 
     def to_state(self, position: tuple[int, int]) -> int:
         """Cell index of a (row, col) position."""

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, Union
+from typing import Any, Union, cast
 
 import gymnasium as gym
 import numpy as np
@@ -223,7 +223,8 @@ class _ModelDynamics:
             one_hot = self.model.encode_action(indices)
             return one_hot, one_hot
         act = np.asarray(actions, dtype=np.float32).reshape(n, -1)
-        low, high = self.action_space.low.reshape(-1), self.action_space.high.reshape(-1)
+        box = cast(spaces.Box, self.action_space)  # Box or Discrete, checked in _check_spaces
+        low, high = box.low.reshape(-1), box.high.reshape(-1)
         if self.clip_actions:
             act = np.clip(act, low, high)
         env_act = th.as_tensor(act, device=device)
@@ -249,7 +250,7 @@ class _ModelDynamics:
             generator=self.generator, return_disagreement=self.record_uncertainty,
         )
         next_obs = sample.next_obs
-        if self._obs_low is not None:
+        if self._obs_low is not None and self._obs_high is not None:  # set together
             next_obs = th.maximum(th.minimum(next_obs, self._obs_high), self._obs_low)
         if self.reward_fn is not None:
             reward = check_fn_output(self.reward_fn(obs_t, env_act, next_obs), (n,), "reward_fn", "reward")
@@ -350,7 +351,7 @@ class ModelVecEnv(VecEnv):
         self.render_mode = None
         super().__init__(num_envs, self.dynamics.observation_space, self.dynamics.action_space)
         self.dynamics.seed(seed)
-        self._obs_shape = self.observation_space.shape
+        self._obs_shape = cast(spaces.Box, self.observation_space).shape  # a Box, checked by _ModelDynamics
         self._obs = np.zeros((num_envs, self.dynamics.obs_dim), dtype=np.float32)
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._actions: np.ndarray | None = None

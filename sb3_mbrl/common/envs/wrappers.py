@@ -19,7 +19,7 @@ They build on Gymnasium's wrappers and add only what those lack:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, SupportsFloat
+from typing import Any, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
@@ -82,7 +82,7 @@ class ActionHistoryObservation(gym.Wrapper):
             one_hot = np.zeros(self._act_dim, dtype=np.float32)
             one_hot[int(np.asarray(action).reshape(-1)[0]) - int(self.env.action_space.start)] = 1.0
             return one_hot
-        space = self.env.action_space
+        space = cast(spaces.Box, self.env.action_space)  # Box or Discrete, checked in __init__
         return np.clip(np.asarray(action, dtype=np.float32).reshape(-1), space.low.reshape(-1), space.high.reshape(-1))
 
     def _obs(self, obs: np.ndarray) -> np.ndarray:
@@ -136,12 +136,12 @@ class HistoryObservation(gym.Wrapper):
         self.frame_slices = [slice(i * dim, (i + 1) * dim) for i in range(history_length)]
         self.current_obs_slice = self.frame_slices[-1]
         end = history_length * dim
-        self.action_slice = slice(end, int(self.observation_space.shape[0])) if self.include_actions else slice(end, end)
+        window_space = cast(spaces.Box, self.observation_space)  # flat Box (FlattenObservation)
+        self.action_slice = slice(end, int(window_space.shape[0])) if self.include_actions else slice(end, end)
         # the window's dtype follows the frame stack's; make it float32 so the spaces agree with the observations
-        if self.observation_space.dtype != np.float32:
-            space = self.observation_space
-            self.observation_space = spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32),
-                                                dtype=np.float32)
+        if window_space.dtype != np.float32:
+            self.observation_space = spaces.Box(window_space.low.astype(np.float32),
+                                                window_space.high.astype(np.float32), dtype=np.float32)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         obs, info = self.env.reset(seed=seed, options=options)
@@ -198,8 +198,8 @@ class FlattenDictObservation(gym.ObservationWrapper):
                                             dtype=dtype)
 
     def observation(self, observation: dict[str, Any]) -> np.ndarray:
-        space = self.env.observation_space
-        parts = [spaces.flatten(space[key], observation[key]) for key in self.keys]
+        space = cast(spaces.Dict, self.env.observation_space)  # checked in __init__, each key flattens to a Box
+        parts = [cast(np.ndarray, spaces.flatten(space[key], observation[key])) for key in self.keys]
         return np.concatenate(parts).astype(self.observation_space.dtype)
 
 

@@ -9,7 +9,7 @@ statistics fitted from data and stored as buffers.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -100,6 +100,8 @@ class EnsembleDynamicsModel(nn.Module):
         (it is pickled with the algorithm).
     """
 
+    elite_idx: th.Tensor  # a buffer registered in __init__ (nn.Module's __getattr__ returns ``Tensor | Module``)
+
     def __init__(
         self,
         observation_space: spaces.Space,
@@ -139,9 +141,13 @@ class EnsembleDynamicsModel(nn.Module):
             raise ValueError("The model needs either learn_reward=True or a reward_fn")
         self.observation_space = observation_space
         self.action_space = action_space
-        self.obs_dim = int(np.prod(observation_space.shape))
+        # checked above: Box observations, Box or Discrete actions
+        self.obs_dim = int(np.prod(cast(spaces.Box, observation_space).shape))
         self.discrete_actions = isinstance(action_space, spaces.Discrete)
-        self.act_dim = int(action_space.n) if self.discrete_actions else int(np.prod(action_space.shape))
+        self.act_dim = (
+            int(action_space.n) if isinstance(action_space, spaces.Discrete)
+            else int(np.prod(cast(spaces.Box, action_space).shape))
+        )
         self.n_members = n_members
         self.n_elites = n_elites
         self.probabilistic = probabilistic
@@ -192,7 +198,9 @@ class EnsembleDynamicsModel(nn.Module):
         # The per-layer L2 penalties 0.5 * wd * ||W||^2 (MBPO) enter as Adam's (coupled) weight decay, whose update
         # adds wd * W to the gradient: the same step as differentiating the penalty, without its forward/backward.
         decayed = [layer.weight for layer in self.net.layers]
-        groups = [{"params": [layer.weight], "weight_decay": layer.weight_decay} for layer in self.net.layers]
+        groups: list[dict[str, Any]] = [
+            {"params": [layer.weight], "weight_decay": layer.weight_decay} for layer in self.net.layers
+        ]
         rest = [p for p in self.parameters() if all(p is not w for w in decayed)]
         groups.append({"params": rest, "weight_decay": 0.0})
         self.optimizer = make_adam(groups, learning_rate, self.device)
@@ -373,16 +381,14 @@ class EnsembleDynamicsModel(nn.Module):
         grouped = x_norm.view(rows // n, n, -1).transpose(0, 1)  # (n_elites, rows / n, in)
         outputs = self(grouped, self.elite_idx)
 
-        def ungroup(t: th.Tensor | None) -> th.Tensor | None:
-            if t is None:
-                return None
+        def ungroup(t: th.Tensor) -> th.Tensor:
             t = t.transpose(0, 1).reshape(rows, *t.shape[2:])[:batch]
             if perm is not None:
                 t = th.empty_like(t).index_copy_(0, perm, t)
             return t
 
         mean, logvar = outputs
-        return ungroup(mean), ungroup(logvar)
+        return ungroup(mean), (ungroup(logvar) if logvar is not None else None)
 
     @th.no_grad()
     def sample(
@@ -425,8 +431,8 @@ class EnsembleDynamicsModel(nn.Module):
                              return_disagreement)
                 for i in range(0, obs_t.shape[0], chunk)
             ]
-            return ModelSample(
-                *(th.cat([p[j] for p in parts]) if parts[0][j] is not None else None for j in range(4))
+            return ModelSample._make(  # disagreement is None in every part or in none
+                th.cat([cast(th.Tensor, p[j]) for p in parts]) if parts[0][j] is not None else None for j in range(4)
             )
         return self._sample(obs_t, act_t, propagation, deterministic, generator, return_disagreement)
 

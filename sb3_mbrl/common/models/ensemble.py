@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, cast
 
 import torch as th
 from torch import nn
@@ -24,7 +25,7 @@ MBPO_WEIGHT_DECAYS = (2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)
 
 # In-place forms of the activations, used where autograd does not need the layer's output (planning, rollouts): they
 # overwrite the fresh matmul output instead of allocating another tensor of the same size.
-_INPLACE_ACTIVATIONS = {
+_INPLACE_ACTIVATIONS: dict[type[nn.Module], Callable[[Any, th.Tensor], th.Tensor]] = {
     nn.SiLU: lambda module, x: F.silu(x, inplace=True),
     nn.ReLU: lambda module, x: F.relu(x, inplace=True),
     nn.ELU: lambda module, x: F.elu(x, module.alpha, inplace=True),
@@ -78,7 +79,8 @@ class EnsembleLinear(nn.Module):
         :param members: indices of the members to use (default: all)
         :return: ``(n, batch, out_features)``
         """
-        weight, bias = self.weight, self.bias
+        weight: th.Tensor = self.weight
+        bias: th.Tensor = self.bias
         if members is not None:
             if isinstance(members, th.Tensor) and members.dim() == 1:
                 # the rows of weight[members], without the overhead of advanced indexing (measured 3-5x cheaper for
@@ -151,4 +153,4 @@ class EnsembleMLP(nn.Module):
         return x
 
     def decay_loss(self) -> th.Tensor:
-        return th.stack([layer.decay_loss() for layer in self.layers]).sum()
+        return th.stack([layer.decay_loss() for layer in cast(Iterable[EnsembleLinear], self.layers)]).sum()

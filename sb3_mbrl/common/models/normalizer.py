@@ -18,6 +18,11 @@ class Normalizer(nn.Module):
     :param eps: spread below which a column is treated as constant
     """
 
+    # buffers registered in __init__ (typed here: nn.Module's __getattr__ returns ``Tensor | Module``)
+    mean: th.Tensor
+    std: th.Tensor
+    fitted: th.Tensor
+
     def __init__(self, size: int, eps: float = 1e-6) -> None:
         super().__init__()
         self.size = size

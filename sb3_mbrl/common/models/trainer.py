@@ -144,7 +144,7 @@ def fit_dynamics_model(
             e = xs.unsqueeze(0).expand(n_members, -1, -1)
             ts_e = ts.unsqueeze(0).expand(n_members, -1) if ts is not None else None
             _, per_member = model.loss(e, ys.unsqueeze(0).expand(n_members, -1, -1), ts_e)
-            if ts is not None:
+            if ts_e is not None:  # ts is not None
                 # early stopping and elite selection also watch the termination classifier
                 mse = mse + model.termination_bce(e, ys.unsqueeze(0).expand(n_members, -1, -1), ts_e)
         return mse, per_member

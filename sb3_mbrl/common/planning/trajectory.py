@@ -20,12 +20,22 @@ PROPAGATION_METHODS = ("fixed", "random", "mean")
 
 @runtime_checkable
 class ModelSampleLike(Protocol):
-    """What :meth:`DynamicsModelProtocol.sample` returns (``sb3_mbrl.common.models.ModelSample`` is one)."""
+    """What :meth:`DynamicsModelProtocol.sample` returns (``sb3_mbrl.common.models.ModelSample`` is one).
 
-    next_obs: th.Tensor  # (B, obs_dim)
-    reward: th.Tensor  # (B,)
-    terminated: th.Tensor  # (B,) bool
-    disagreement: th.Tensor | None  # (B,) or None
+    Read-only members (properties), so that a NamedTuple such as ``ModelSample`` matches.
+    """
+
+    @property
+    def next_obs(self) -> th.Tensor: ...  # (B, obs_dim)
+
+    @property
+    def reward(self) -> th.Tensor: ...  # (B,)
+
+    @property
+    def terminated(self) -> th.Tensor: ...  # (B,) bool
+
+    @property
+    def disagreement(self) -> th.Tensor | None: ...  # (B,) or None
 
 
 @runtime_checkable
