@@ -11,6 +11,7 @@ replay buffer, attached to an SB3 off-policy algorithm without touching its ``tr
 
 from __future__ import annotations
 
+import numbers
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -111,7 +112,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         for arg, value in (("model_train_freq", model_train_freq), ("rollouts_per_step", rollouts_per_step),
                            ("epoch_length", epoch_length), ("model_retain_epochs", model_retain_epochs),
                            ("rollout_batch_size", rollout_batch_size)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name}: {arg} must be an integer >= 1, got {value!r}")
         if not 0.0 < real_ratio <= 1.0:
             raise ValueError(f"{name}: real_ratio must be in (0, 1], got {real_ratio}")
