@@ -408,8 +408,8 @@ class MPCPolicy(BasePolicy):
 
     def reset_planner(self, planner_seed: int | None = None) -> None:
         """
-        Forget the warm-start memory of :meth:`predict` (all rows), and with ``planner_seed`` also reseed its
-        random numbers.
+        Restart the random stream of state-less :meth:`predict` calls (``state=None``; a passed state carries its own),
+        and with ``planner_seed`` also reseed it.
         """
         if planner_seed is not None:
             self.planner_seed = int(planner_seed)
