@@ -45,6 +45,7 @@ from sb3_mbrl.common.trajectories import (  # noqa: F401 (re-exported: they live
     model_actions,
     open_loop_predictions,
 )
+from sb3_mbrl.zoo_registry import load_zoo_agent
 
 
 def _pyplot() -> Any:
@@ -445,8 +446,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         import torch as th
 
         th.set_num_threads(1)
-        from sb3_mbrl.zoo import load_zoo_agent
-
         agent, env, log_path = load_zoo_agent(args.algo, args.env, args.folder, args.exp_id, args.load_best, args.seed)
         prefix = args.output or os.path.join(log_path, env_folder_name(args.env))
         result = plot_model_diagnostics(agent, env, prefix, args.episodes, args.horizon, args.dims, args.max_steps)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from sb3_mbrl import zoo
+from sb3_mbrl import zoo_registry
 
 REPO = Path(__file__).resolve().parents[1]
 # example -> the algorithm it needs (None: only what is merged already)
@@ -26,8 +26,8 @@ def test_every_example_is_tested():
 @pytest.mark.parametrize("example", sorted(EXAMPLES))
 def test_example_runs(example, tmp_path):
     algo = EXAMPLES[example]
-    if algo is not None and zoo.ZOO_BY_NAME[algo].load() is None:
-        pytest.skip(f"{example} needs {zoo.ZOO_BY_NAME[algo].import_path}, not importable yet (not merged)")
+    if algo is not None and zoo_registry.ZOO_BY_NAME[algo].load() is None:
+        pytest.skip(f"{example} needs {zoo_registry.ZOO_BY_NAME[algo].import_path}, not importable yet (not merged)")
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1",
                SB3_MBRL_QUICK="1")
     result = subprocess.run([sys.executable, str(REPO / "examples" / example), "--quick"], cwd=tmp_path, env=env,

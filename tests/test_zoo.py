@@ -13,7 +13,7 @@ import optuna
 import pytest
 import yaml
 
-from sb3_mbrl import MBPO, zoo
+from sb3_mbrl import MBPO, hyperparams_opt, zoo, zoo_registry
 
 REPO = Path(__file__).resolve().parents[1]
 TOP_CONFIGS = REPO / "zoo_configs"
@@ -55,9 +55,9 @@ def run_cli(*args: str, cwd: Path, timeout: int = 300) -> subprocess.CompletedPr
 
 
 def algorithm_class(name: str):
-    cls = zoo.ZOO_BY_NAME[name].load()
+    cls = zoo_registry.ZOO_BY_NAME[name].load()
     if cls is None:
-        pytest.skip(f"{name}: its class ({zoo.ZOO_BY_NAME[name].import_path}) is not importable yet (not merged)")
+        pytest.skip(f"{name}: its class ({zoo_registry.ZOO_BY_NAME[name].import_path}) is not importable yet (not merged)")
     return cls
 
 
@@ -69,19 +69,19 @@ def constructor_params(cls) -> set[str]:
 
 
 def test_top_level_configs_match_packaged_ones():
-    packaged = sorted(p.name for p in zoo.CONFIG_DIR.glob("*.yml"))
+    packaged = sorted(p.name for p in zoo_registry.CONFIG_DIR.glob("*.yml"))
     assert packaged == sorted(p.name for p in TOP_CONFIGS.glob("*.yml"))
-    assert set(packaged) == {f"{algo.name}.yml" for algo in zoo.ZOO_ALGORITHMS}
+    assert set(packaged) == {f"{algo.name}.yml" for algo in zoo_registry.ZOO_ALGORITHMS}
     for name in packaged:
-        assert filecmp.cmp(zoo.CONFIG_DIR / name, TOP_CONFIGS / name, shallow=False), (
+        assert filecmp.cmp(zoo_registry.CONFIG_DIR / name, TOP_CONFIGS / name, shallow=False), (
             f"zoo_configs/{name} differs from sb3_mbrl/zoo_configs/{name}: `cp sb3_mbrl/zoo_configs/*.yml zoo_configs/`"
         )
 
 
-@pytest.mark.parametrize("algo", [a.name for a in zoo.ZOO_ALGORITHMS])
+@pytest.mark.parametrize("algo", [a.name for a in zoo_registry.ZOO_ALGORITHMS])
 def test_config_entries_are_well_formed(algo):
-    entries = yaml.safe_load(zoo.ZOO_BY_NAME[algo].config.read_text())
-    assert zoo.ZOO_BY_NAME[algo].default_env in entries
+    entries = yaml.safe_load(zoo_registry.ZOO_BY_NAME[algo].config.read_text())
+    assert zoo_registry.ZOO_BY_NAME[algo].default_env in entries
     for env_id, entry in entries.items():
         assert int(float(entry["n_timesteps"])) > 0 and "policy" in entry, env_id
         for key in ("policy_kwargs", "replay_buffer_kwargs", "monitor_kwargs"):
@@ -89,17 +89,17 @@ def test_config_entries_are_well_formed(algo):
                 assert isinstance(eval(entry[key]), dict), (env_id, key)
 
 
-@pytest.mark.parametrize("algo", [a.name for a in zoo.ZOO_ALGORITHMS])
+@pytest.mark.parametrize("algo", [a.name for a in zoo_registry.ZOO_ALGORITHMS])
 def test_config_keys_are_constructor_arguments(algo):
     cls = algorithm_class(algo)
     params = constructor_params(cls)
-    entries = yaml.safe_load(zoo.ZOO_BY_NAME[algo].config.read_text())
+    entries = yaml.safe_load(zoo_registry.ZOO_BY_NAME[algo].config.read_text())
     for env_id, entry in entries.items():
         unknown = set(entry) - params - ZOO_KEYS
         assert not unknown, f"{algo} {env_id}: {sorted(unknown)} are not {cls.__name__} arguments"
 
 
-MBPO_ENTRIES = yaml.safe_load((zoo.CONFIG_DIR / "mbpo.yml").read_text())
+MBPO_ENTRIES = yaml.safe_load((zoo_registry.CONFIG_DIR / "mbpo.yml").read_text())
 
 
 @pytest.mark.parametrize("env_id", sorted(MBPO_ENTRIES))
@@ -131,7 +131,7 @@ def test_mbpo_entries_build(env_id, tmp_path, monkeypatch):
 
 def test_default_train_argv_is_mbpo_on_pendulum():
     assert zoo.build_train_argv([]) == [
-        "--algo", "mbpo", "--env", "Pendulum-v1", "--conf-file", str(zoo.CONFIG_DIR / "mbpo.yml"),
+        "--algo", "mbpo", "--env", "Pendulum-v1", "--conf-file", str(zoo_registry.CONFIG_DIR / "mbpo.yml"),
         "--num-threads", "1", "--progress", "--eval-freq", "200",
     ]
 
@@ -174,17 +174,19 @@ def test_storage_must_be_a_journal_file_or_url():
 
 
 def test_registration_and_missing_algorithms(tmp_path, monkeypatch):
-    from rl_zoo3 import hyperparams_opt
+    from rl_zoo3 import hyperparams_opt as rl_zoo_hyperparams_opt
     from rl_zoo3.utils import ALGOS
 
-    registered = zoo.register()
+    registered = zoo_registry.register()
     assert registered["mbpo"] is MBPO and ALGOS["mbpo"] is MBPO
-    assert hyperparams_opt.HYPERPARAMS_SAMPLER["mbpo"] is zoo.sample_mbpo_params
-    assert hyperparams_opt.HYPERPARAMS_CONVERTER["mbpo"] is zoo.convert_mbpo_params
-    assert set(registered) == set(zoo.available_algorithms())
+    assert rl_zoo_hyperparams_opt.HYPERPARAMS_SAMPLER["mbpo"] is hyperparams_opt.sample_mbpo_params
+    assert rl_zoo_hyperparams_opt.HYPERPARAMS_CONVERTER["mbpo"] is hyperparams_opt.convert_mbpo_params
+    assert set(registered) == set(zoo_registry.available_algorithms())
     # not merged yet: skipped
-    def entry(import_path: str) -> zoo.ZooAlgorithm:
-        return zoo.ZooAlgorithm("x", import_path, zoo.sample_mbpo_params, zoo.convert_mbpo_params, "Pendulum-v1")
+    def entry(import_path: str) -> zoo_registry.ZooAlgorithm:
+        return zoo_registry.ZooAlgorithm(
+            "x", import_path, hyperparams_opt.sample_mbpo_params, hyperparams_opt.convert_mbpo_params, "Pendulum-v1"
+        )
 
     assert entry("sb3_mbrl:NotMergedYet").load() is None
     assert entry("sb3_mbrl.not_merged:X").load() is None
@@ -205,16 +207,31 @@ def test_usage(capsys):
 
 
 def test_unavailable_algorithm_is_a_clear_error():
-    missing = [a.name for a in zoo.ZOO_ALGORITHMS if a.load() is None]
+    missing = [a.name for a in zoo_registry.ZOO_ALGORITHMS if a.load() is None]
     if not missing:
         pytest.skip("every algorithm is merged")
     with pytest.raises(SystemExit, match=f"{missing[0]} is not available"):
         zoo.main(["train", "--algo", missing[0]])
 
 
-@pytest.mark.parametrize("algo", [a.name for a in zoo.ZOO_ALGORITHMS])
+def test_plots_do_not_import_the_cli():
+    """One import direction: the CLI (sb3_mbrl.zoo) imports plots when it plots, plots never import the CLI."""
+    code = "import sys, sb3_mbrl.plots; assert 'sb3_mbrl.zoo' not in sys.modules, 'plots imported the CLI'"
+    subprocess.run([sys.executable, "-c", code], check=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=120)
+
+
+def test_enjoy_without_requests_names_the_fix(monkeypatch):
+    """rl-zoo3's enjoy imports requests without depending on it: one line naming the fix, not a traceback."""
+    for module in ("rl_zoo3.enjoy", "rl_zoo3.load_from_hub"):
+        monkeypatch.delitem(sys.modules, module, raising=False)
+    monkeypatch.setitem(sys.modules, "requests", None)  # `import requests` raises ModuleNotFoundError
+    with pytest.raises(SystemExit, match=r"needs `requests`.*sb3-mbrl\[zoo\]"):
+        zoo.enjoy(["--no-render"])
+
+
+@pytest.mark.parametrize("algo", [a.name for a in zoo_registry.ZOO_ALGORITHMS])
 def test_samplers_and_converters(algo, monkeypatch):
-    zoo_algo = zoo.ZOO_BY_NAME[algo]
+    zoo_algo = zoo_registry.ZOO_BY_NAME[algo]
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     for _ in range(5):
         trial = study.ask()
@@ -226,7 +243,7 @@ def test_samplers_and_converters(algo, monkeypatch):
     if cls is not None:
         assert set(sampled) <= constructor_params(cls)
     # hyperparameters fixed with --hyperparams are not tuned
-    monkeypatch.setattr(zoo, "PINNED_HYPERPARAMS", {"learning_rate", "policy_kwargs", "model_kwargs"})
+    monkeypatch.setattr(hyperparams_opt, "PINNED_HYPERPARAMS", {"learning_rate", "policy_kwargs", "model_kwargs"})
     trial = study.ask()
     sampled = zoo_algo.sampler(trial, 1, 1, {"using_her_replay_buffer": False, "her_kwargs": {}})
     assert not {"learning_rate", "policy_kwargs", "model_kwargs"} & set(sampled)
@@ -257,7 +274,7 @@ def test_default_train_writes_where_rl_zoo_does(default_run):
     assert args["num_threads"] == 1 and args["progress"] and args["conf_file"].endswith("mbpo.yml")
     assert "300/300" in result.stdout  # the progress bar
     model = MBPO.load(run_dir / "Pendulum-v1.zip", device="cpu")
-    assert model.num_timesteps == 300 and model._n_model_fits >= 1
+    assert model.num_timesteps == 300 and model.model_based_state.n_fits >= 1
 
 
 def test_enjoy_runs_the_trained_agent(default_run):
@@ -334,7 +351,8 @@ def test_optuna_with_journal_storage(tmp_path):
     assert len(trials) == 2
     # tuned: SAC's discount, learning rate and Polyak coefficient and the real ratio; the rest was pinned
     assert set(trials[0].params) == {"one_minus_gamma", "learning_rate", "tau", "real_ratio"}
-    assert set(zoo.convert_mbpo_params(study.best_trial.params)) <= set(inspect.signature(MBPO.__init__).parameters)
+    best = hyperparams_opt.convert_mbpo_params(study.best_trial.params)
+    assert set(best) <= set(inspect.signature(MBPO.__init__).parameters)
 
 
 @pytest.mark.parametrize("env_id", ["PointMaze_UMazeDense-v3", "FetchReachDense-v4"])
