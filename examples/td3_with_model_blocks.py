@@ -79,7 +79,8 @@ def main() -> None:
     mean_return, std_return = evaluate_policy(td3, gym.make("Pendulum-v1"), n_eval_episodes=10, warn=False)
     print(f"TD3 + model blocks after {n_timesteps} steps: return {mean_return:.1f} +/- {std_return:.1f} "
           f"(random actions: {random_return(gym.make('Pendulum-v1')):.1f})")
-    print(f"model fits: {td3._n_model_fits}; imagined transitions in the pool: {td3.replay_buffer.imagined_size}")
+    print(f"model fits: {td3.model_based_state.n_fits}; imagined transitions in the pool: "
+          f"{td3.replay_buffer.imagined_size}")
     # the model travels with the agent: load and continue
     td3.save("td3_with_model")
     loaded = TD3WithModel.load("td3_with_model", env=gym.make("Pendulum-v1"))

@@ -9,6 +9,7 @@ from sb3_mbrl.common.callbacks import ImaginationCallback, ModelLearningCallback
 from sb3_mbrl.common.diagnostics import DiagnosticsCallback
 from sb3_mbrl.common.envs import ModelEnv, ModelVecEnv
 from sb3_mbrl.common.model_based import DynamicsModelSaveMixin
+from sb3_mbrl.common.model_state import ModelBasedState
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPredictionError, fit_dynamics_model
 from sb3_mbrl.dyna_dqn import DynaDQN
 from sb3_mbrl.dyna_q import DynaQ
@@ -31,6 +32,7 @@ __all__ = [
     "EnsembleDynamicsModel",
     "ImaginationCallback",
     "ModelAugmentedReplayBuffer",
+    "ModelBasedState",
     "ModelEnv",
     "ModelFitError",
     "ModelLearningCallback",

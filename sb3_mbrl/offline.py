@@ -48,6 +48,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.save_util import load_from_pkl
 
+from sb3_mbrl.common.buffers import flatten_replay_buffer
 from sb3_mbrl.common.envs.model_env import ModelVecEnv
 from sb3_mbrl.common.models import EnsembleDynamicsModel
 
@@ -126,45 +127,21 @@ def transitions_from_replay_buffer(
     """
     if action_units not in ("scaled", "env"):
         raise ValueError(f"action_units must be 'scaled' or 'env' for a replay buffer, got {action_units!r}")
-    upper = buffer.buffer_size if buffer.full else buffer.pos
-    if upper == 0:
+    if buffer.size() == 0:
         raise ValueError("The replay buffer is empty")
-    memory_optimized = bool(getattr(buffer, "optimize_memory_usage", False))
-    if memory_optimized:
-        # next_obs of slot i lives in observations[i + 1]; when full, slot `pos` holds the next_obs of `pos - 1`
-        # and its own observation is gone (SB3 skips it when sampling)
-        idx = np.arange(upper)
-        if buffer.full:
-            idx = idx[idx != buffer.pos]
-        next_idx = (idx + 1) % buffer.buffer_size
-    else:
-        idx = np.arange(upper)
-        next_idx = idx
-    n_envs = buffer.n_envs
-    n = len(idx) * n_envs
-
-    def flat(x: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        return x[rows].reshape(len(rows) * n_envs, *x.shape[2:])
-
+    stored = flatten_replay_buffer(buffer, copy=True)
+    actions = stored["actions"]
+    n = len(actions)
+    obs, next_obs = stored["obs"], stored["next_obs"]
     if isinstance(buffer, DictReplayBuffer):
-        obs = _flatten_dict_obs({k: flat(v, idx) for k, v in buffer.observations.items()}, obs_keys, n)
-        next_obs = _flatten_dict_obs({k: flat(v, idx) for k, v in buffer.next_observations.items()}, obs_keys, n)
-    else:
-        obs = flat(buffer.observations, idx)
-        next_obs = flat(buffer.observations if memory_optimized else buffer.next_observations, next_idx)
-    timeouts = getattr(buffer, "timeouts", np.zeros_like(buffer.dones))
-    actions = flat(buffer.actions, idx)
+        obs = _flatten_dict_obs(obs, obs_keys, n)
+        next_obs = _flatten_dict_obs(next_obs, obs_keys, n)
     discrete = isinstance(buffer.action_space, spaces.Discrete)
     if action_units == "scaled" and not discrete:
         actions = _unscale(actions.reshape(n, -1).astype(np.float32), buffer.action_space)
     return _finish(
-        {
-            "obs": obs,
-            "actions": actions,
-            "next_obs": next_obs,
-            "rewards": flat(buffer.rewards, idx),
-            "terminations": flat(buffer.dones * (1.0 - timeouts), idx),
-        },
+        {"obs": obs, "actions": actions, "next_obs": next_obs, "rewards": stored["rewards"],
+         "terminations": stored["terminations"]},
         discrete,
     )
 

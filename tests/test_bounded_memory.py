@@ -36,7 +36,7 @@ class RSSRecorder(BaseCallback):
     def _on_rollout_end(self) -> None:
         buffer = self.model.replay_buffer
         self.max_imagined_size = max(self.max_imagined_size, buffer.imagined_size)
-        if getattr(self.model, "_n_model_fits", 0) > 0:  # before, the pool holds nothing at its initial capacity
+        if self.model.model_based_state.n_fits > 0:  # before, the pool holds nothing at its initial capacity
             self.capacities.add(buffer.imagined.capacity)
 
 

@@ -120,7 +120,7 @@ def test_user_termination_fn_replaces_learned_head():
     assert agent.learn_termination is False and not agent.dynamics_model.learn_termination
     assert agent.termination_source == "the user termination_fn"
     agent.learn(400)
-    assert agent._n_model_fits >= 1
+    assert agent.model_based_state.n_fits >= 1
     assert agent.replay_buffer.imagined.dones[: agent.replay_buffer.imagined_size].sum() == 0
 
 
@@ -130,7 +130,7 @@ def test_imagined_rows_reach_dqn_batches_only_after_the_first_fit():
 
     # before learning_starts: no fit, no imagined data, every sampled row is real
     agent.learn(150)
-    assert getattr(agent, "_n_model_fits", 0) == 0 and buffer.imagined_size == 0
+    assert agent.model_based_state.n_fits == 0 and buffer.imagined_size == 0
     batch = buffer.sample(64)
     real_obs = buffer.observations[: buffer.pos, 0]
     assert _in_rows(batch.observations.numpy(), real_obs).all()
@@ -140,12 +140,12 @@ def test_imagined_rows_reach_dqn_batches_only_after_the_first_fit():
     # no imagined data exists at any step before the first fit
     class NoImaginedBeforeFit(BaseCallback):
         def _on_step(self):
-            if getattr(self.model, "_n_model_fits", 0) == 0:
+            if self.model.model_based_state.n_fits == 0:
                 assert self.model.replay_buffer.imagined_size == 0
             return True
 
     agent.learn(450, callback=NoImaginedBeforeFit(), reset_num_timesteps=False)
-    assert agent._n_model_fits >= 3 and buffer.imagined_size > 0
+    assert agent.model_based_state.n_fits >= 3 and buffer.imagined_size > 0
     # every DQN batch (all after the first fit) has exactly 1 - real_ratio imagined rows
     assert len(buffer.calls) == agent._n_updates > 0
     n_imagined = TINY["batch_size"] - round(TINY["real_ratio"] * TINY["batch_size"])
@@ -199,7 +199,7 @@ def _optimizer_state_equal(a, b):
 def test_save_load_continue(tmp_path, reset_num_timesteps):
     agent = tiny(learn_termination=True)  # the learned head is saved and loaded too
     agent.learn(500)
-    assert agent._n_model_fits >= 3
+    assert agent.model_based_state.n_fits >= 3
     path = tmp_path / "dyna_dqn.zip"
     agent.save(path)
     loaded = DynaDQN.load(path, env=gym.make("CartPole-v1"), device="cpu")
@@ -223,10 +223,10 @@ def test_save_load_continue(tmp_path, reset_num_timesteps):
     assert th.equal(sample_a.next_obs, sample_b.next_obs) and th.equal(sample_a.terminated, sample_b.terminated)
 
     # learning continues with the loaded model: it is refitted (warm start), imagination resumes, DQN trains
-    fits, updates = loaded._n_model_fits, loaded._n_updates
+    fits, updates = loaded.model_based_state.n_fits, loaded._n_updates
     before = _params(loaded.dynamics_model)
     loaded.learn(400, reset_num_timesteps=reset_num_timesteps)
-    assert loaded._n_model_fits > fits and loaded._n_updates > updates
+    assert loaded.model_based_state.n_fits > fits and loaded._n_updates > updates
     assert loaded.replay_buffer.imagined_size > 0
     after = _params(loaded.dynamics_model)
     assert any(not th.equal(before[k], after[k]) for k in before)
@@ -249,7 +249,7 @@ def _run(seed):
 def test_same_seed_same_run():
     a, actions_a, rewards_a = _run(3)
     b, actions_b, rewards_b = _run(3)
-    assert a._n_model_fits >= 3
+    assert a.model_based_state.n_fits >= 3
     assert actions_a == actions_b and rewards_a == rewards_b
     assert all(th.equal(x, y) for x, y in zip(a.policy.parameters(), b.policy.parameters(), strict=True))
     model_a, model_b = a.dynamics_model.state_dict(), b.dynamics_model.state_dict()

@@ -91,7 +91,7 @@ def test_nan_model_output_in_imagination_dropped_and_logged(name, mode, monkeypa
     monkeypatch.setattr(model.dynamics_model, "sample", nan_sample(model, mode))
     with pytest.warns(UserWarning, match="Dropped an imagined rollout batch.*NaN/inf"):
         model.learn(120)
-    assert model._n_model_fits == 2 and model._model_dropped_batches == 2
+    assert (model.model_based_state.n_fits, model.model_based_state.n_dropped_batches) == (2, 2)
     assert model.replay_buffer.imagined_size == 0
     poisoned = agent_tensors(model)
     assert_all_finite(poisoned)
@@ -134,7 +134,7 @@ def test_nan_model_output_in_planning_raises(mode, monkeypatch):
 def test_nan_fit_loss_restores_model_and_training_goes_on(name, monkeypatch):
     model = make(name)
     model.learn(60)  # one good fit at step 50
-    assert model._n_model_fits == 1
+    assert model.model_based_state.n_fits == 1
     dynamics_model = model.dynamics_model
     good, good_optimizer = model_state(model), copy.deepcopy(dynamics_model.optimizer.state_dict())
     real_loss = dynamics_model.loss
@@ -154,7 +154,7 @@ def test_nan_fit_loss_restores_model_and_training_goes_on(name, monkeypatch):
     with pytest.warns(UserWarning, match="loss became nan at epoch 1, step 1.*restored"):
         model.learn(50, reset_num_timesteps=False)  # the fit at step 100 diverges
     assert model.num_timesteps == 110
-    assert model._model_fit_failures == 1 and model._n_model_fits == 1
+    assert (model.model_based_state.n_fit_failures, model.model_based_state.n_fits) == (1, 1)
     for key, value in model_state(model).items():
         assert th.equal(good[key], value), key
     restored = dynamics_model.optimizer.state_dict()["state"]
@@ -166,7 +166,7 @@ def test_nan_fit_loss_restores_model_and_training_goes_on(name, monkeypatch):
     # the next fit, with a sane loss, succeeds
     monkeypatch.setattr(dynamics_model, "loss", real_loss)
     model.learn(50, reset_num_timesteps=False)
-    assert model._n_model_fits == 2 and model._model_fit_failures == 1
+    assert (model.model_based_state.n_fits, model.model_based_state.n_fit_failures) == (2, 1)
 
 
 def test_pets_keeps_random_actions_until_a_fit_succeeds(monkeypatch):
@@ -178,7 +178,7 @@ def test_pets_keeps_random_actions_until_a_fit_succeeds(monkeypatch):
     with pytest.warns(UserWarning, match="failed and was undone"):
         model.learn(80)
     # one failed fit at step 50, none retried at every step, and no planning with the unfitted model
-    assert model._model_fit_failures == 1 and model._n_model_fits == 0 and not planned
+    assert (model.model_based_state.n_fit_failures, model.model_based_state.n_fits) == (1, 0) and not planned
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -205,14 +205,39 @@ BAD_FNS = {
                           "termination_fn must return a bool tensor"),
     "termination_nan": ("termination_fn", lambda o, a, n: th.full(o.shape[:1], float("nan")), FloatingPointError,
                         "termination_fn returned NaN or inf termination flags"),
+    # a float that is not a 0/1 flag (here a reward function passed as the termination function) is refused, not cast
+    "termination_float": ("termination_fn", lambda o, a, n: -(n**2).sum(-1), TypeError,
+                          r"termination_fn returned torch.float32 values other than 0 and 1 \(e.g. -?\d"),
 }
 
 
 @pytest.mark.parametrize("case", sorted(BAD_FNS))
 @pytest.mark.parametrize("name", WITH_REWARD_FN)
-def test_bad_user_fn_raises_clear_error(name, case):
+def test_bad_user_fn_raises_clear_error_at_construction(name, case):
     arg, fn, error, match = BAD_FNS[case]
-    model = make(name, **{arg: fn})
+    with pytest.raises(error, match=match):
+        make(name, **{arg: fn})  # the function is probed once on a batch drawn from the spaces
+
+
+def _good_at_first_call(bad_fn, kind: str):
+    """A function whose first call (the construction probe) is right and whose later calls return ``bad_fn``'s."""
+    calls = []
+
+    def fn(obs, action, next_obs):
+        calls.append(1)
+        if len(calls) == 1:
+            return th.zeros(obs.shape[:1], dtype=th.float32 if kind == "reward" else th.bool)
+        return bad_fn(obs, action, next_obs)
+
+    return fn
+
+
+@pytest.mark.parametrize("name", WITH_REWARD_FN)
+@pytest.mark.parametrize("case", ["reward_nan", "termination_float"])
+def test_bad_user_fn_output_during_learning_raises_clear_error(name, case):
+    """A function that passes the construction probe is checked again on every imagined or planned batch."""
+    arg, fn, error, match = BAD_FNS[case]
+    model = make(name, **{arg: _good_at_first_call(fn, "reward" if arg == "reward_fn" else "termination")})
     with pytest.raises(error, match=match):
         model.learn(70)  # the first fit is at step 50: imagination (MBPO) or planning (PETS) then calls the fn
     if name == "MBPO":
@@ -331,3 +356,10 @@ def test_named_dict_fix_works(name):
     env = FlattenDictObservation(SpacesEnv(DICT, BOX))
     model = make(name, env=env)
     assert model.observation_space.shape == (4,)
+
+
+@pytest.mark.parametrize("name", WITH_REWARD_FN)
+def test_float_flags_termination_fn_is_accepted(name):
+    """0/1 floats are unambiguous flags (as mbrl-lib's termination functions return them): accepted as bool."""
+    model = make(name, termination_fn=lambda o, a, n: (n[..., 0] > 0.5).float())
+    assert model.termination_source == "the user termination_fn"

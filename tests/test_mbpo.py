@@ -1,12 +1,15 @@
 """MBPO end to end: learning, save/load/continue, determinism."""
 
+import json
+import zipfile
+
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_mbrl import MBPO
+from sb3_mbrl import MBPO, ModelBasedState
 
 TINY = dict(
     learning_starts=100,
@@ -58,7 +61,7 @@ def state(model: MBPO) -> dict[str, th.Tensor]:
 def test_save_load_continue(tmp_path):
     model = MBPO("MlpPolicy", "Pendulum-v1", seed=0, **TINY)
     model.learn(300)
-    assert model._n_model_fits == 3  # at steps 100, 200, 300
+    assert model.model_based_state.n_fits == 3  # at steps 100, 200, 300
     path = tmp_path / "mbpo.zip"
     model.save(path)
     loaded = MBPO.load(path, env=model.get_env())
@@ -75,11 +78,31 @@ def test_save_load_continue(tmp_path):
     sample_b = loaded.dynamics_model.sample(obs, np.zeros((5, 1), np.float32), "fixed", deterministic=True)
     assert th.equal(sample_a.next_obs, sample_b.next_obs)
     # the loaded agent continues: keeps the fit schedule and refits the same model
-    assert loaded._n_model_fits == 3 and loaded.num_timesteps == 300
+    assert loaded.model_based_state == model.model_based_state == ModelBasedState(3, 0, 300, 100, 0)
+    assert loaded.model_based_state.n_fits == 3 and loaded.num_timesteps == 300
+    legacy = MBPO.load(_as_saved_before_the_state(path, tmp_path / "legacy.zip"), env=model.get_env())
+    assert legacy.model_based_state == model.model_based_state and legacy._n_model_fits == 3
+    assert not {"_n_model_fits", "_last_model_fit_step"} & set(vars(legacy))
     loaded.load_replay_buffer(_save_buffer(model, tmp_path))
     loaded.learn(200, reset_num_timesteps=False)
-    assert loaded._n_model_fits == 5 and loaded.num_timesteps == 500
+    assert loaded.model_based_state.n_fits == 5 and loaded.num_timesteps == 500
     assert loaded.replay_buffer.imagined_size > 0
+
+
+def _as_saved_before_the_state(path, legacy_path):
+    """A copy of a saved agent's zip whose data holds the fit counters as the attributes of earlier versions."""
+    with zipfile.ZipFile(path) as source, zipfile.ZipFile(legacy_path, "w") as target:
+        for name in source.namelist():
+            content = source.read(name)
+            if name == "data":
+                data = json.loads(content)
+                state = data.pop("model_based_state")
+                data.update(_n_model_fits=state["n_fits"], _model_fit_failures=state["n_fit_failures"],
+                            _last_model_fit_step=state["last_fit_step"], _model_fit_interval=state["fit_interval"],
+                            _model_dropped_batches=state["n_dropped_batches"])
+                content = json.dumps(data).encode()
+            target.writestr(name, content)
+    return legacy_path
 
 
 def _save_buffer(model, tmp_path):
@@ -120,7 +143,7 @@ def test_multi_env(n_envs):
 
     model = MBPO("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=n_envs, seed=0), seed=0, **TINY)
     model.learn(400)
-    assert model._n_model_fits >= 1 and model.replay_buffer.imagined_size > 0
+    assert model.model_based_state.n_fits >= 1 and model.replay_buffer.imagined_size > 0
 
 
 def test_ensemble_critic_policy_matches_per_member_and_trains():

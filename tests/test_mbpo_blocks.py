@@ -19,9 +19,11 @@ from sb3_mbrl import (
     EnsembleDynamicsModel,
     ImaginationCallback,
     ModelAugmentedReplayBuffer,
+    ModelBasedState,
     ModelLearningCallback,
     tasks,
 )
+from sb3_mbrl.common.buffers import flatten_replay_buffer
 from sb3_mbrl.common.callbacks import rollout_length
 
 OBS = spaces.Box(-10, 10, (3,), np.float32)
@@ -98,6 +100,49 @@ def test_buffer_multi_env_and_vecnormalize():
     assert th.allclose(batch.observations[imagined_rows], th.full((5, 3), 1.0), atol=1e-3)  # (4 - 2) / 2
 
 
+def test_flatten_replay_buffer_rows_terminations_and_copies():
+    buffer = ReplayBuffer(8, OBS, ACT, device="cpu", n_envs=2, handle_timeout_termination=True)  # 4 slots of 2 envs
+    for i in range(3):
+        obs = np.array([[i, 0, 0], [i, 1, 0]], np.float32)
+        infos = [{"TimeLimit.truncated": i == 2}, {}]
+        buffer.add(obs, obs + 1, np.full((2, 1), i, np.float32), np.array([i, -i]), np.array([i == 2, i == 1]), infos)
+    data = flatten_replay_buffer(buffer)
+    assert data["obs"].shape == (6, 3) and data["actions"].shape == (6, 1) and data["rewards"].shape == (6,)
+    assert data["obs"][:, :2].tolist() == [[0, 0], [0, 1], [1, 0], [1, 1], [2, 0], [2, 1]]  # slot i, env e: i * 2 + e
+    assert data["rewards"].tolist() == [0, 0, 1, -1, 2, -2]
+    assert data["terminations"].tolist() == [0, 0, 0, 1, 0, 0]  # env 0's done at slot 2 is a time-limit truncation
+    assert np.array_equal(data["next_obs"], data["obs"] + 1)
+    assert np.shares_memory(data["obs"], buffer.observations)  # views where no copy is needed
+    copies = flatten_replay_buffer(buffer, copy=True)
+    assert not any(np.shares_memory(copies[k], getattr(buffer, a)) for k, a in
+                   (("obs", "observations"), ("actions", "actions"), ("next_obs", "next_observations"),
+                    ("rewards", "rewards")))
+    for key, value in data.items():
+        assert np.array_equal(value, copies[key]), key
+    real = ModelAugmentedReplayBuffer(4, OBS, ACT, device="cpu", n_envs=2)
+    fill(real, 3, n_envs=2)
+    expected = flatten_replay_buffer(real)
+    for key, value in real.real_transitions().items():
+        assert np.array_equal(value, expected[key]), key
+
+
+def test_model_based_state_takes_over_the_attributes_of_earlier_versions():
+    class Saved:  # an agent loaded from a file of an earlier version: the counters were attributes of their own
+        def __init__(self):
+            self._n_model_fits, self._model_fit_failures, self._last_model_fit_step = 4, 1, 500
+            self._model_fit_interval, self._model_dropped_batches = 100, 2
+
+    agent = Saved()
+    peeked = ModelBasedState.of(agent, attach=False)
+    assert peeked == ModelBasedState(4, 1, 500, 100, 2) and "model_based_state" not in vars(agent)
+    assert vars(agent)["_n_model_fits"] == 4  # left as it was
+    state = ModelBasedState.of(agent)
+    assert state == peeked and agent.model_based_state is state and set(vars(agent)) == {"model_based_state"}
+    assert ModelBasedState.of(agent) is state
+    fresh = object.__new__(Saved)
+    assert ModelBasedState.of(fresh, attach=False) == ModelBasedState() and not vars(fresh)
+
+
 def test_buffer_rejects_optimize_memory():
     with pytest.raises(ValueError, match="optimize_memory_usage"):
         ModelAugmentedReplayBuffer(10, OBS, ACT, optimize_memory_usage=True, handle_timeout_termination=False)
@@ -118,15 +163,15 @@ def test_rollout_length_schedule():
 def test_no_imagined_data_before_first_fit_then_bounded():
     model = MBPO("MlpPolicy", "Pendulum-v1", seed=0, **TINY)
     model.learn(99)
-    assert model.replay_buffer.imagined_size == 0 and getattr(model, "_n_model_fits", 0) == 0
+    assert model.replay_buffer.imagined_size == 0 and model.model_based_state.n_fits == 0
     model.learn(1, reset_num_timesteps=False)  # SB3 adds num_timesteps: runs to step 100
-    assert model._n_model_fits == 1
+    assert model.model_based_state.n_fits == 1
     assert model.replay_buffer.imagined_size == TINY["rollouts_per_step"] * TINY["model_train_freq"]
     model.learn(400, reset_num_timesteps=False)
     capacity = TINY["rollouts_per_step"] * TINY["epoch_length"] * 1 * 1
     assert model.replay_buffer.imagined_size <= capacity
     assert model.replay_buffer.imagined.capacity == capacity
-    assert model._n_model_fits == 5
+    assert model.model_based_state.n_fits == 5
 
 
 @pytest.mark.parametrize("always_terminate", [True, False])
@@ -205,7 +250,7 @@ def test_blocks_attached_to_td3_train_it():
     ]
     before = [p.clone() for p in td3.critic.parameters()]
     td3.learn(400, callback=callbacks)
-    assert td3._n_model_fits >= 3
+    assert td3.model_based_state.n_fits >= 3
     assert td3.replay_buffer.imagined_size > 0
     assert td3._n_updates > 0
     assert any(not th.equal(a, b) for a, b in zip(before, td3.critic.parameters(), strict=True))
@@ -236,6 +281,8 @@ def test_hand_attached_model_saved_as_state_dicts_and_continues(tmp_path):
         data = archive.read("data").decode()
     assert '"dynamics_model"' not in data  # not cloudpickled into the JSON data
     loaded = TD3WithModel.load(tmp_path / "td3", env=gym.make("Pendulum-v1"))
+    # the fit schedule the first callback attached (fits at steps 100 and 200) travels with the agent
+    assert loaded.model_based_state == td3.model_based_state == ModelBasedState(2, 0, 200, 100, 0)
     old, new = td3.dynamics_model, loaded.dynamics_model
     assert (new.n_members, new.n_elites, new.reward_fn) == (3, 2, tasks.pendulum_reward)
     assert th.equal(new.elite_idx, old.elite_idx)
@@ -245,6 +292,7 @@ def test_hand_attached_model_saved_as_state_dicts_and_continues(tmp_path):
     loaded.learn(100, callback=[ModelLearningCallback(model_train_freq=50, fit_kwargs=dict(max_epochs=1))],
                  reset_num_timesteps=False)
     assert loaded.num_timesteps == 300
+    assert loaded.model_based_state == ModelBasedState(4, 0, 300, 50, 0)  # fits at 250 and 300, not at once at 201
     # without a model attached, the mixin saves and loads as the host does
     bare = TD3WithModel("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8]))
     bare.save(tmp_path / "bare")

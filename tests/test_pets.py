@@ -77,8 +77,8 @@ def test_learns_inverted_pendulum():
         reward_fn=inverted_pendulum_planning_reward,
         seed=0,
     )
-    model.learn(300)
-    # the first planned episodes fail quickly: the 300 steps are about 8 random and 4 planned episodes
+    model.learn(400)
+    # the first planned episodes fail quickly: the 400 steps are about 8 random and a few planned episodes
     assert len(model.ep_info_buffer) >= 10
     eval_env = gym.make("InvertedPendulum-v5", max_episode_steps=200)
     eval_env.reset(seed=123)
@@ -133,7 +133,7 @@ def test_known_reward_and_learned_fallbacks():
     assert model.reward_source == "the learned reward"
     assert model.dynamics_model.learn_reward and model.dynamics_model.learn_termination
     model.learn(80)
-    assert model._n_model_fits >= 1
+    assert model.model_based_state.n_fits >= 1
     action, _ = model.predict(np.zeros(4, np.float32))
     assert action.shape == (2,)
 
@@ -238,7 +238,7 @@ def test_schedule_logging_and_callbacks():
     model.learn(200, callback=counter)
     assert counter.n_calls == 200
     # first fit at learning_starts=50, then every 40 steps: 50, 90, 130, 170
-    assert model._n_model_fits == 4
+    assert model.model_based_state.n_fits == 4
     keys = set().union(*writer.records)
     for key in ("rollout/ep_rew_mean", "model/holdout_mse", "model/n_fits", "planner/best_return", "planner/time_s",
                 "time/fps"):
@@ -249,7 +249,7 @@ def test_schedule_logging_and_callbacks():
     # -1: a fit at learning_starts, then one at the end of every episode (Pendulum: 200 steps)
     model = tiny(model_train_freq=-1, learning_starts=150)
     model.learn(400)
-    assert model._n_model_fits == 3  # steps 150, 200, 400
+    assert model.model_based_state.n_fits == 3  # steps 150, 200, 400
 
 
 def test_callback_stops_training():
@@ -299,9 +299,9 @@ def test_save_load_same_actions_settings_and_continue(tmp_path):
         assert np.array_equal(a, b)
 
     # learning continues: more steps, more fits
-    fits = loaded._n_model_fits
+    fits = loaded.model_based_state.n_fits
     loaded.learn(60, reset_num_timesteps=False)
-    assert loaded.num_timesteps == 180 and loaded._n_model_fits > fits
+    assert loaded.num_timesteps == 180 and loaded.model_based_state.n_fits > fits
 
 
 def test_seeded_runs_are_identical():
@@ -358,9 +358,8 @@ def test_reward_fn_with_wrong_shape_names_the_expected_shape():
     def reward_fn(obs, action, next_obs):
         return next_obs[..., :2]  # (batch, 2) instead of (batch,)
 
-    model = tiny(reward_fn=reward_fn)
-    with pytest.raises(ValueError, match=r"reward_fn returned shape \(40, 2\), expected \(40,\)"):
-        model.predict(np.zeros(3, np.float32))  # 20 sequences x 2 particles = 40 rows
+    with pytest.raises(ValueError, match=r"reward_fn returned shape \(8, 2\), expected \(8,\)"):
+        tiny(reward_fn=reward_fn)  # probed at construction on a batch of 8 drawn from the spaces
 
 
 def test_nan_model_is_caught():

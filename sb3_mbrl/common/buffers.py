@@ -14,11 +14,59 @@ from typing import Any, cast
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.buffers import NStepReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import DictReplayBuffer, NStepReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_mbrl.common.utils import check_n_steps
+
+
+def flatten_replay_buffer(buffer: ReplayBuffer, copy: bool = False) -> dict[str, Any]:
+    """
+    The transitions stored in an SB3 replay buffer, flattened over its envs: its ``(buffer_size, n_envs, ...)`` arrays,
+    up to ``pos`` (all of them once ``full``), become ``(n_slots * n_envs, ...)`` arrays whose row ``i * n_envs + e``
+    is slot ``i`` of env ``e`` (slot order, which is not the order of insertion once the buffer has wrapped around).
+
+    :param buffer: a ``ReplayBuffer`` (with ``optimize_memory_usage``, the next observation of a slot is read from the
+        next slot, and the slot at ``pos`` of a full buffer, whose observation was overwritten, is left out) or a
+        ``DictReplayBuffer`` (its observations come back as dicts of flattened arrays, by key)
+    :param copy: return arrays of their own; False: views of the buffer's arrays where no copy is needed (they then
+        change as the buffer is added to)
+    :return: ``obs``, ``actions``, ``next_obs``, ``rewards`` and ``terminations`` (dones that are not time-limit
+        truncations: ``dones * (1 - timeouts)``)
+    """
+    upper = buffer.buffer_size if buffer.full else buffer.pos
+    rows: slice | np.ndarray = slice(0, upper)
+    next_rows = rows
+    memory_optimized = bool(getattr(buffer, "optimize_memory_usage", False))
+    if memory_optimized:
+        # the next observation of slot i lives in observations[i + 1]; once full, slot `pos` holds the next
+        # observation of slot `pos - 1` and its own observation is gone (SB3 skips it when sampling)
+        idx = np.arange(upper)
+        if buffer.full:
+            idx = idx[idx != buffer.pos]
+        rows, next_rows = idx, (idx + 1) % buffer.buffer_size
+
+    def flat(x: np.ndarray, at: slice | np.ndarray = rows) -> np.ndarray:
+        part = x[at]
+        out = part.reshape(part.shape[0] * buffer.n_envs, *x.shape[2:])
+        return out.copy() if copy and np.may_share_memory(out, x) else out
+
+    if isinstance(buffer, DictReplayBuffer):
+        obs: Any = {key: flat(value) for key, value in buffer.observations.items()}
+        next_obs: Any = {key: flat(value) for key, value in buffer.next_observations.items()}
+    else:
+        obs = flat(buffer.observations)
+        next_obs = flat(buffer.observations, next_rows) if memory_optimized else flat(buffer.next_observations)
+    dones = flat(buffer.dones)
+    timeouts = getattr(buffer, "timeouts", None)  # SB3's buffers have it (zeros without timeout handling)
+    return {
+        "obs": obs,
+        "actions": flat(buffer.actions),
+        "next_obs": next_obs,
+        "rewards": flat(buffer.rewards),
+        "terminations": dones * (1.0 - flat(timeouts)) if timeouts is not None else dones.copy(),
+    }
 
 
 @dataclass
@@ -227,19 +275,7 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
         All stored real transitions, flattened over envs, as raw arrays: ``obs``, ``actions``, ``next_obs``,
         ``rewards``, ``terminations`` (dones that are not time-limit truncations).
         """
-        upper = self.buffer_size if self.full else self.pos
-
-        def flat(x: np.ndarray) -> np.ndarray:
-            return x[:upper].reshape(upper * self.n_envs, *x.shape[2:])
-
-        terminations = self.dones[:upper] * (1.0 - self.timeouts[:upper])
-        return {
-            "obs": flat(self.observations),
-            "actions": flat(self.actions),
-            "next_obs": flat(self.next_observations),
-            "rewards": flat(self.rewards),
-            "terminations": flat(terminations),
-        }
+        return flatten_replay_buffer(self)
 
     def sample_real_obs(self, n: int) -> np.ndarray:
         """``n`` raw observations drawn uniformly from the real buffer (start states of imagined rollouts)."""

@@ -8,7 +8,9 @@ the imagination callback, placed after it, branches short rollouts from real sta
 imagined pool right after each fit. Both work with any ``OffPolicyAlgorithm`` whose replay buffer is a
 :class:`~sb3_mbrl.common.buffers.ModelAugmentedReplayBuffer` and which has a ``dynamics_model`` attribute
 (an :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel`): MBPO and DynaDQN set it up, and a user can set it
-on TD3, TQC or CrossQ by hand.
+on TD3, TQC or CrossQ by hand. The two share the fit schedule through the algorithm's ``model_based_state``
+(:class:`~sb3_mbrl.common.model_state.ModelBasedState`, saved with the agent), which the first of them creates when
+the algorithm has none.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_mbrl.common.buffers import ImaginationStats, ModelAugmentedReplayBuffer
-from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPredictionError
+from sb3_mbrl.common.model_state import ModelBasedState, fit_or_keep_last
+from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelPredictionError
 from sb3_mbrl.common.utils import check_n_steps
 
 
@@ -72,8 +75,10 @@ class ModelLearningCallback(BaseCallback):
     Fit the algorithm's ``dynamics_model`` on its real replay buffer every ``model_train_freq`` env steps.
 
     The first fit happens at the first rollout end once ``learning_starts`` steps (the algorithm's, by default)
-    have been collected. Fits warm-start from the current weights. A diverging fit (:class:`ModelFitError`)
-    keeps the last good model, is logged (``model/fit_failures``) and warned about; training goes on.
+    have been collected. Fits warm-start from the current weights. A diverging fit
+    (:class:`~sb3_mbrl.common.models.ModelFitError`) keeps the last good model, is logged (``model/fit_failures``) and
+    warned about; training goes on. The fit counters and schedule are kept in the algorithm's ``model_based_state``
+    (:class:`~sb3_mbrl.common.model_state.ModelBasedState`).
 
     :param model_train_freq: env steps between fits
     :param learning_starts: env steps before the first fit (None: the algorithm's ``learning_starts``)
@@ -103,16 +108,18 @@ class ModelLearningCallback(BaseCallback):
     def _init_callback(self) -> None:
         _dynamics_model(self.model)
         _augmented_buffer(self.model)
+        ModelBasedState.of(self.model)  # attached here when the blocks are set on an algorithm by hand
 
     def _on_step(self) -> bool:
         return True
 
     def _on_rollout_end(self) -> None:
-        algo: Any = self.model  # any SB3 algorithm with a dynamics_model: the fit counters are kept on it
+        algo: Any = self.model  # any SB3 algorithm with a dynamics_model
         dynamics_model = _dynamics_model(algo)
         buffer = _augmented_buffer(algo)
+        state = ModelBasedState.of(algo)
         starts = algo.learning_starts if self.learning_starts is None else self.learning_starts
-        last_fit = getattr(algo, "_last_model_fit_step", None)
+        last_fit = state.last_fit_step
         if last_fit is not None and last_fit > algo.num_timesteps:
             last_fit = None  # the step counter was reset (learn(reset_num_timesteps=True), e.g. after load())
         if algo.num_timesteps < max(starts, 1) or buffer.real_size() < 2:
@@ -125,21 +132,15 @@ class ModelLearningCallback(BaseCallback):
         actions = data["actions"]
         if isinstance(algo.action_space, spaces.Discrete):
             actions = actions.reshape(-1).astype(np.int64)
-        algo._model_fit_interval = self.model_train_freq if last_fit is None else algo.num_timesteps - last_fit
-        algo._last_model_fit_step = algo.num_timesteps
-        try:
-            self.last_metrics = dynamics_model.fit(
-                data["obs"], actions, data["next_obs"], data["rewards"],
-                data["terminations"] if dynamics_model.learn_termination else None,
-                logger=self.logger, **self.fit_kwargs,
-            )
-        except ModelFitError as err:
-            algo._model_fit_failures = getattr(algo, "_model_fit_failures", 0) + 1
-            self.logger.record("model/fit_failures", algo._model_fit_failures)
-            warnings.warn(f"{err} Training continues with the last good model.")
+        state.fit_interval = self.model_train_freq if last_fit is None else algo.num_timesteps - last_fit
+        metrics = fit_or_keep_last(
+            dynamics_model, state, algo.num_timesteps, data["obs"], actions, data["next_obs"], data["rewards"],
+            data["terminations"] if dynamics_model.learn_termination else None,
+            logger=self.logger, owner=type(self).__name__, **self.fit_kwargs,
+        )
+        if metrics is None:
             return
-        algo._n_model_fits = getattr(algo, "_n_model_fits", 0) + 1
-        self.logger.record("model/n_fits", algo._n_model_fits)
+        self.last_metrics = metrics
         if self.verbose >= 1:
             m = self.last_metrics
             print(
@@ -224,7 +225,7 @@ class ImaginationCallback(BaseCallback):
     def _init_callback(self) -> None:
         _dynamics_model(self.model)
         _augmented_buffer(self.model)
-        self._fits_seen = getattr(self.model, "_n_model_fits", 0)
+        self._fits_seen = ModelBasedState.of(self.model).n_fits
         if self.policy_fn is None:
             self.policy_fn = epsilon_greedy_policy_fn if hasattr(self.model, "exploration_rate") else sac_like_policy_fn
         if self.n_steps > 1:
@@ -239,11 +240,11 @@ class ImaginationCallback(BaseCallback):
         return rollout_length(self.rollout_schedule, self.model.num_timesteps / self.epoch_length)
 
     def _on_rollout_end(self) -> None:
-        n_fits = getattr(self.model, "_n_model_fits", 0)
-        if n_fits <= self._fits_seen:
+        state = ModelBasedState.of(self.model)
+        if state.n_fits <= self._fits_seen:
             return
-        self._fits_seen = n_fits
-        self.imagine(self.rollouts_per_step * max(getattr(self.model, "_model_fit_interval", 1), 1))
+        self._fits_seen = state.n_fits
+        self.imagine(self.rollouts_per_step * max(state.fit_interval or 1, 1))
 
     def imagine(self, n_rollouts: int) -> int:
         """
@@ -251,7 +252,8 @@ class ImaginationCallback(BaseCallback):
 
         :return: the number of imagined transitions added
         """
-        algo: Any = self.model  # any SB3 algorithm with a dynamics_model: the dropped-batch counter is kept on it
+        algo: Any = self.model  # any SB3 algorithm with a dynamics_model
+        state = ModelBasedState.of(algo)  # the dropped-batch counter is kept there
         buffer = _augmented_buffer(algo)
         dynamics_model = _dynamics_model(algo)
         k = self.current_rollout_length()
@@ -260,7 +262,7 @@ class ImaginationCallback(BaseCallback):
         act = self.policy_fn(algo)
         vec_normalize = algo.get_vec_normalize_env()
         # the env step of the fit that made this model, stored with each row (the pool's age, see diagnostics)
-        fit_step = int(getattr(algo, "_last_model_fit_step", algo.num_timesteps))
+        fit_step = int(algo.num_timesteps if state.last_fit_step is None else state.last_fit_step)
         added, dropped, dropped_rollouts, terminated_total = 0, 0, 0, 0
         for start in range(0, n_rollouts, self.rollout_batch_size):
             n = min(self.rollout_batch_size, n_rollouts - start)
@@ -283,8 +285,8 @@ class ImaginationCallback(BaseCallback):
         self.logger.record("model/real_size", buffer.real_size())
         self.logger.record("model/imagined_terminated_frac", terminated_total / max(added, 1))
         if dropped:
-            algo._model_dropped_batches = getattr(algo, "_model_dropped_batches", 0) + dropped
-            self.logger.record("model/dropped_batches", algo._model_dropped_batches)
+            state.n_dropped_batches += dropped
+            self.logger.record("model/dropped_batches", state.n_dropped_batches)
         return added
 
     @th.no_grad()

@@ -38,7 +38,8 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize, unwrap_vec_normalize
 from torch.nn import functional as F
 
-from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
+from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer, flatten_replay_buffer
+from sb3_mbrl.common.model_state import ModelBasedState
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelPredictionError
 from sb3_mbrl.common.trajectories import Trajectory, collect_trajectories, k_step_errors
 
@@ -191,7 +192,7 @@ class DiagnosticsCallback(BaseCallback):
             self.max_episode_steps = discount_horizon(float(algo.gamma))
         if self.diagnostics_env is None:
             self.diagnostics_env = self._make_env()
-        self._fits_seen = getattr(algo, "_n_model_fits", 0)
+        self._fits_seen = ModelBasedState.of(algo, attach=False).n_fits
         # kept across learn() calls (a counter reset is noticed in _on_rollout_end), so that learning in chunks
         # (learn(500) then learn(500, reset_num_timesteps=False)) keeps the diagnostics_freq schedule
         if self.progress_csv is not None:
@@ -257,7 +258,7 @@ class DiagnosticsCallback(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
-        n_fits = getattr(self.model, "_n_model_fits", 0)
+        n_fits = ModelBasedState.of(self.model, attach=False).n_fits
         new_fit = n_fits > self._fits_seen
         self._fits_seen = n_fits
         step = self.model.num_timesteps
@@ -410,8 +411,8 @@ class DiagnosticsCallback(BaseCallback):
         buffer = getattr(self.model, "replay_buffer", None)
         if buffer is None or buffer.size() == 0:
             return None
-        upper = buffer.buffer_size if buffer.full else buffer.pos
-        obs = buffer.observations[:upper].reshape(upper * buffer.n_envs, -1)
+        obs = flatten_replay_buffer(buffer)["obs"]
+        obs = obs.reshape(len(obs), -1)
         if len(obs) > _STATE_STD_ROWS:
             obs = obs[np.random.randint(0, len(obs), size=_STATE_STD_ROWS)]
         std = obs.astype(np.float64).std(axis=0)

@@ -24,9 +24,10 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.callbacks import ImaginationCallback, ModelLearningCallback, rollout_length
 from sb3_mbrl.common.model_settings import OFF_POLICY_RESERVED, resolve_model_fit_kwargs, resolve_model_kwargs
+from sb3_mbrl.common.model_state import ModelBasedState
 from sb3_mbrl.common.models import EnsembleDynamicsModel
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
-from sb3_mbrl.common.tasks import RewardFn, TerminationFn
+from sb3_mbrl.common.tasks import RewardFn, TerminationFn, probe_task_fn
 from sb3_mbrl.common.utils import (
     BufferActionAdapter,
     check_finite_transition,
@@ -43,11 +44,13 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
     Dyna-style model-based training for an SB3 off-policy algorithm (MBPO's schedule,
     https://arxiv.org/abs/1906.08253): an :class:`EnsembleDynamicsModel` in ``self.dynamics_model``, fitted by
     :class:`ModelLearningCallback`, imagined into the buffer by :class:`ImaginationCallback`, mixed into the
-    host's batches by :class:`ModelAugmentedReplayBuffer`; the model and its optimiser are saved with the agent.
+    host's batches by :class:`ModelAugmentedReplayBuffer`; the model and its optimiser are saved with the agent, and
+    so is the fit schedule the two callbacks share (``self.model_based_state``, a :class:`ModelBasedState`).
     """
 
     dynamics_model: EnsembleDynamicsModel
     replay_buffer: ModelAugmentedReplayBuffer
+    model_based_state: ModelBasedState
 
     @classmethod
     def _model_based_buffer_args(
@@ -131,6 +134,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         self.imagined_n_steps = imagined_n_steps
         # saved, so load() without an env still finds the task
         self._task_key = vec_env_task_key(self.env)  # type: ignore[attr-defined]
+        self.model_based_state = ModelBasedState()  # the fit counters and schedule, saved with the agent
 
     def _setup_model(self) -> None:
         # fused Adam for the agent's networks where available: the same steps, less time per update
@@ -139,10 +143,15 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
             # SB3 warns that n_steps > 1 is ignored with a custom buffer class: ours gets n_steps in its kwargs
             warnings.filterwarnings("ignore", message=r"`n_steps=\d+` is ignored because a custom")
             super()._setup_model()  # type: ignore[misc]
+        self.model_based_state = ModelBasedState.of(self)  # load(): agents saved before it held the counters apart
         fn, learn_termination, source = resolve_termination(
             self.env, self._task_key, self.termination_fn, self.learn_termination  # type: ignore[attr-defined]
         )
         self.learn_termination = learn_termination  # saved resolved, so load() rebuilds the same heads
+        # the user's functions, called once on a batch from the spaces: a wrong output is refused before any env step
+        for user_fn, fn_name, kind in ((self.termination_fn, "termination_fn", "termination"),  # type: ignore[attr-defined]
+                                       (self.reward_fn, "reward_fn", "reward")):  # type: ignore[attr-defined]
+            probe_task_fn(user_fn, self.observation_space, self.action_space, fn_name, kind)  # type: ignore[attr-defined]
         if self.rollout_schedule is None or self.imagined_n_steps is None:  # saved resolved too
             schedule, n_steps = self._auto_imagination(learned_termination=learn_termination)
             if self.rollout_schedule is None:
@@ -219,6 +228,11 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
                 "policy will be trained. Pass a larger total_timesteps or a smaller learning_starts.",
                 stacklevel=3,
             )
+
+    @property
+    def _n_model_fits(self) -> int:
+        """Model fits that succeeded (read-only: ``model_based_state.n_fits``)."""
+        return self.model_based_state.n_fits
 
     def _with_model_callbacks(self, callback: MaybeCallback) -> list:
         """The model callbacks first (they must run before the user's), then the user's callbacks."""

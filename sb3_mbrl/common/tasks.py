@@ -19,6 +19,7 @@ import re
 from collections.abc import Callable
 
 import gymnasium as gym
+import numpy as np
 import torch as th
 
 RewardFn = Callable[[th.Tensor, th.Tensor, th.Tensor], th.Tensor]
@@ -142,10 +143,52 @@ def check_fn_output(
         raise FloatingPointError(f"{name} returned NaN or inf termination flags; return a bool tensor.")
     if out.dtype != th.bool:
         if th.is_floating_point(out) or out.dtype in (th.int8, th.int16, th.int32, th.int64, th.uint8):
+            flags = (out == 0) | (out == 1)
+            if not flags.all():
+                # a float that is not a 0/1 flag is no termination: a reward function passed by mistake, or a
+                # threshold left out; casting it (any nonzero -> terminated) would end every imagined rollout
+                example = float(out[~flags].flatten()[0])
+                raise TypeError(
+                    f"{name} returned {out.dtype} values other than 0 and 1 (e.g. {example:.4g}): a termination function "
+                    "returns a bool tensor, one flag per row, e.g. `next_obs[..., 0].abs() > 1.0`."
+                )
             out = out != 0
         else:
             raise TypeError(f"{name} must return a bool tensor, got {out.dtype}.")
     return out
+
+
+def probe_task_fn(fn: Callable | None, observation_space: gym.Space, action_space: gym.Space, name: str, kind: str) -> None:
+    """
+    Call a user reward or termination function once, at construction, on a small batch drawn from the spaces, and
+    validate its output as :func:`check_fn_output` does during learning: a wrong return type, shape or dtype is
+    refused before any env step instead of at the first imagined rollout.
+
+    :param fn: the function ``fn(obs, action, next_obs)`` (env-space actions), or None (nothing to probe)
+    :param observation_space: the env's observation space (a flat Box)
+    :param action_space: the env's action space
+    :param name: the argument's name, for the error message (``"termination_fn"``)
+    :param kind: ``"reward"`` or ``"termination"``
+    """
+    if fn is None or not isinstance(observation_space, gym.spaces.Box):
+        return
+    batch = 8
+    generator = np.random.default_rng(0)
+    low = np.nan_to_num(observation_space.low.astype(np.float64), neginf=-1.0)
+    high = np.nan_to_num(observation_space.high.astype(np.float64), posinf=1.0)
+    low, high = np.minimum(low, high), np.maximum(low, high)
+    obs = th.as_tensor(generator.uniform(low, high, size=(2, batch, *observation_space.shape)), dtype=th.float32)
+    if isinstance(action_space, gym.spaces.Box):
+        a_low = np.nan_to_num(action_space.low.astype(np.float64), neginf=-1.0)
+        a_high = np.nan_to_num(action_space.high.astype(np.float64), posinf=1.0)
+        action = th.as_tensor(generator.uniform(a_low, a_high, size=(batch, *action_space.shape)), dtype=th.float32)
+    elif isinstance(action_space, gym.spaces.Discrete):  # one-hot, as the dynamics model passes them
+        action = th.nn.functional.one_hot(th.as_tensor(generator.integers(action_space.n, size=batch)),
+                                          int(action_space.n)).float()
+    else:
+        return
+    out = fn(obs[0], action, obs[1])
+    check_fn_output(out, (batch,), name, kind)
 
 
 # ---------------------------------------------------------------------------------------------------

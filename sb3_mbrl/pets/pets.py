@@ -4,7 +4,6 @@ import io
 import pathlib
 import sys
 import time
-import warnings
 from typing import Any, ClassVar, TypeVar, cast
 
 import numpy as np
@@ -18,8 +17,10 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import safe_mean
 
 from sb3_mbrl.common import tasks
+from sb3_mbrl.common.buffers import flatten_replay_buffer
 from sb3_mbrl.common.model_settings import MODEL_SIGNATURE_DEFAULTS, resolve_model_fit_kwargs, resolve_model_kwargs
-from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError
+from sb3_mbrl.common.model_state import ModelBasedState, fit_or_keep_last
+from sb3_mbrl.common.models import EnsembleDynamicsModel
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import (
@@ -193,8 +194,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         self.planning_dtype = planning_dtype
         self._task_key = vec_env_task_key(self.env)
         self._planner_seed: int | None = None
-        self._n_model_fits = 0
-        self._model_fit_failures = 0
+        self.model_based_state = ModelBasedState()  # the fit counters, saved with the agent
         self._steps_since_fit = 0
         self._last_dump_episode = 0
         if _init_setup_model:
@@ -206,6 +206,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         if getattr(self, "observation_space", None) is None:
             raise ValueError("PETS needs an env to build its model: pass env=..., or use PETS.load(path, env=...)")
         self.set_random_seed(self.seed)
+        self.model_based_state = ModelBasedState.of(self)  # load(): agents saved before it held the counters apart
         if self._planner_seed is None:
             # without a seed, a random one (saved with the agent, so that a loaded agent plans alike)
             self._planner_seed = (  # SeedSequence() draws an int entropy from the OS
@@ -228,6 +229,9 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         term_fn, learn_termination, self.termination_source = resolve_termination(
             self.env, self._task_key, self.termination_fn, self.learn_termination
         )
+        # the user's functions, called once on a batch from the spaces: a wrong output is refused before planning
+        tasks.probe_task_fn(self.termination_fn, self.observation_space, self.action_space, "termination_fn", "termination")
+        tasks.probe_task_fn(self.reward_fn, self.observation_space, self.action_space, "reward_fn", "reward")
         model_kwargs = dict(self.model_kwargs)
         obs_preprocess = model_kwargs.pop("obs_preprocess", None)
         if isinstance(obs_preprocess, str):  # "auto": the task's known preprocessing, if any
@@ -285,6 +289,11 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     def dynamics_model(self) -> EnsembleDynamicsModel:
         """The ensemble dynamics model (owned by the policy, saved in its ``state_dict``)."""
         return self.policy.dynamics_model
+
+    @property
+    def _n_model_fits(self) -> int:
+        """Model fits that succeeded (read-only: ``model_based_state.n_fits``)."""
+        return self.model_based_state.n_fits
 
     # ------------------------------------------------------------------ training loop
 
@@ -348,7 +357,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
 
     def _sample_actions(self) -> np.ndarray:
         assert self._last_obs is not None and self.env is not None
-        if self._n_model_fits == 0 or self.num_timesteps < self.learning_starts:
+        if self.model_based_state.n_fits == 0 or self.num_timesteps < self.learning_starts:
             return np.array([self.action_space.sample() for _ in range(self.env.num_envs)])
         if self._last_episode_starts is not None and len(self._train_state) == self.env.num_envs:
             # a new episode starts without the previous episode's plan (nor iCEM's elites)
@@ -377,7 +386,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     def _fit_due(self, dones: np.ndarray) -> bool:
         if self.num_timesteps < self.learning_starts or self.replay_buffer.size() * self.replay_buffer.n_envs < 2:
             return False
-        if self._n_model_fits == 0 and getattr(self, "_model_fit_failures", 0) == 0:
+        if self.model_based_state.n_fits == 0 and self.model_based_state.n_fit_failures == 0:
             return True
         if self.model_train_freq > 0:
             return self._steps_since_fit >= self.model_train_freq
@@ -385,52 +394,36 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
 
     def _transitions(self) -> dict[str, np.ndarray]:
         """Every stored transition, flattened over the envs."""
-        buffer = self.replay_buffer
-        n = buffer.buffer_size if buffer.full else buffer.pos
-
-        def flat(array: np.ndarray) -> np.ndarray:
-            return array[:n].reshape(n * buffer.n_envs, *array.shape[2:])
-
-        dones = flat(buffer.dones)
-        timeouts = flat(buffer.timeouts)
-        return dict(
-            obs=flat(buffer.observations),
-            actions=flat(buffer.actions),
-            next_obs=flat(buffer.next_observations),
-            rewards=flat(buffer.rewards),
-            terminations=dones * (1.0 - timeouts),
-        )
+        return flatten_replay_buffer(self.replay_buffer)
 
     def _fit_model(self) -> None:
         """Fit the dynamics model on the whole buffer (warm-starting from its current weights)."""
         data = self._transitions()
-        try:
-            metrics = self.policy.dynamics_model.fit(
-                data["obs"],
-                data["actions"].reshape(len(data["obs"]), -1).astype(np.float32),
-                data["next_obs"],
-                data["rewards"],
-                data["terminations"],
-                **self.model_fit_kwargs,
-                logger=self.logger,
-                generator=self._fit_generator,
-            )
-        except ModelFitError as err:
-            # the model was restored to its weights before the fit: keep planning with it (random actions while no
-            # fit has succeeded yet), and retry at the next scheduled fit
-            self._model_fit_failures = getattr(self, "_model_fit_failures", 0) + 1
-            self._steps_since_fit = 0
-            self.logger.record("model/fit_failures", self._model_fit_failures)
-            warnings.warn(f"PETS: model fit at step {self.num_timesteps} failed and was undone: {err}", stacklevel=2)
-            return
-        self._n_model_fits += 1
+        # a failed fit is undone: PETS keeps planning with the model before it (random actions while no fit has
+        # succeeded yet), and retries at the next scheduled fit
+        metrics = fit_or_keep_last(
+            self.policy.dynamics_model,
+            self.model_based_state,
+            self.num_timesteps,
+            data["obs"],
+            data["actions"].reshape(len(data["obs"]), -1).astype(np.float32),
+            data["next_obs"],
+            data["rewards"],
+            data["terminations"],
+            logger=self.logger,
+            owner="PETS",
+            generator=self._fit_generator,
+            **self.model_fit_kwargs,
+        )
         self._steps_since_fit = 0
+        if metrics is None:
+            return
         self._n_updates += 1
-        self.logger.record("model/n_fits", self._n_model_fits)
         if self.verbose >= 1:
             print(
-                f"PETS: model fit {self._n_model_fits} at step {self.num_timesteps} on {len(data['obs'])} transitions: "
-                f"{int(metrics['epochs'])} epochs, holdout MSE {metrics['holdout_mse']:.4f}, {metrics['fit_time']:.1f}s"
+                f"PETS: model fit {self.model_based_state.n_fits} at step {self.num_timesteps} on {len(data['obs'])} "
+                f"transitions: {int(metrics['epochs'])} epochs, holdout MSE {metrics['holdout_mse']:.4f}, "
+                f"{metrics['fit_time']:.1f}s"
             )
 
     def dump_logs(self) -> None:

@@ -19,9 +19,8 @@ from stable_baselines3.common.type_aliases import PyTorchObs
 from stable_baselines3.common.utils import get_device
 
 from sb3_mbrl.common.model_settings import MODEL_SIGNATURE_DEFAULTS, resolve_model_kwargs
-from sb3_mbrl.common.models import EnsembleDynamicsModel
+from sb3_mbrl.common.models import PROPAGATIONS, EnsembleDynamicsModel
 from sb3_mbrl.common.planning import (
-    PROPAGATION_METHODS,
     CEMOptimizer,
     ICEMOptimizer,
     MPPIOptimizer,
@@ -221,8 +220,8 @@ class MPCPolicy(BasePolicy):
         check_box_action_space(action_space, "MPCPolicy")
         if planner not in PLANNERS:
             raise ValueError(f"planner must be one of {sorted(PLANNERS)}, got {planner!r}")
-        if propagation not in PROPAGATION_METHODS:
-            raise ValueError(f"propagation must be one of {PROPAGATION_METHODS}, got {propagation!r}")
+        if propagation not in PROPAGATIONS:
+            raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
         if n_particles < 1:
             raise ValueError(f"n_particles must be >= 1, got {n_particles}")
         if horizon < 1:

@@ -25,6 +25,8 @@ from sb3_mbrl.common.models.trainer import fit_dynamics_model
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn, check_fn_output
 from sb3_mbrl.common.utils import check_model_based_spaces, fused_adam_supported
 
+# how EnsembleDynamicsModel.sample() picks the ensemble member of each row (the one list of them: the trajectory
+# evaluation of the planners and PETS's policy check their propagation against it too)
 PROPAGATIONS = ("random", "fixed", "mean")
 
 

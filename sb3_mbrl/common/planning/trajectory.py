@@ -13,9 +13,10 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch as th
 
+from sb3_mbrl.common.models.dynamics import PROPAGATIONS
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn, check_fn_output
 
-PROPAGATION_METHODS = ("fixed", "random", "mean")
+PROPAGATION_METHODS = PROPAGATIONS  # the model's propagation methods, under the name this module exported first
 
 
 @runtime_checkable
@@ -106,8 +107,8 @@ def evaluate_action_sequences(
     :raises FloatingPointError: when the model predicts non-finite next observations or rewards for a live
         particle, or the returns are not finite
     """
-    if propagation not in PROPAGATION_METHODS:
-        raise ValueError(f"propagation must be one of {PROPAGATION_METHODS}, got {propagation!r}.")
+    if propagation not in PROPAGATIONS:
+        raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}.")
     if n_particles < 1:
         raise ValueError(f"n_particles must be >= 1, got {n_particles}.")
     if action_sequences.dim() != 3:
