@@ -31,22 +31,25 @@ import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
-# MBPO settings per task (paper: https://github.com/jannerm/mbpo/tree/master/examples/config).
+# MBPO settings per task (paper: https://github.com/jannerm/mbpo/tree/master/examples/config), with the paper's model:
+# Gaussian NLL heads fitted with early stopping from the first epoch (MBPO's class defaults since 0.1.0 differ:
+# deterministic members, fits of at least 500 steps; the tagged ablations override these two keys)
+PAPER_MODEL = dict(model_kwargs=dict(probabilistic=True), model_fit_kwargs=dict(min_steps=0))
 CONFIGS: dict[str, dict] = {
     "InvertedPendulum-v5": dict(
         learning_starts=250, epoch_length=250, model_train_freq=250, rollout_schedule=(1, 15, 1, 1),
-        rollouts_per_step=400, gradient_steps=10, real_ratio=0.05,
+        rollouts_per_step=400, gradient_steps=10, real_ratio=0.05, **PAPER_MODEL,
     ),
     # Pendulum (not in the paper): InvertedPendulum's schedule, 20 updates per step, small nets, gamma 0.98 (a sweep of
     # seed 0-2 runs to 2,000 steps is in benchmarks/README.md)
     "Pendulum-v1": dict(
         learning_starts=250, epoch_length=250, model_train_freq=250, rollout_schedule=(1, 1, 1, 1),
         rollouts_per_step=400, gradient_steps=20, real_ratio=0.05, learning_rate=1e-3, gamma=0.98,
-        policy_kwargs=dict(net_arch=[64, 64]),
+        policy_kwargs=dict(net_arch=[64, 64]), **PAPER_MODEL,
     ),
     "Hopper-v5": dict(
         learning_starts=5000, epoch_length=1000, model_train_freq=250, rollout_schedule=(20, 100, 1, 15),
-        rollouts_per_step=400, gradient_steps=20, real_ratio=0.05,
+        rollouts_per_step=400, gradient_steps=20, real_ratio=0.05, **PAPER_MODEL,
     ),
 }
 SAC_CONFIGS: dict[str, dict] = {

@@ -21,7 +21,9 @@ def test_model_kwargs_reach_the_model_unchanged_and_merge_over_defaults():
     assert (dm.n_members, dm.n_elites, dm.probabilistic) == (3, 2, False)
     assert [layer.out_features for layer in dm.net.layers][:2] == [8, 8]
     assert dm.optimizer.param_groups[0]["lr"] == 5e-4
-    assert model.model_callbacks()[0].fit_kwargs == dict(max_epochs=1, batch_size=32)
+    # MBPO's fit default (min_steps=500) stays under the user's keys
+    assert model.model_callbacks()[0].fit_kwargs == dict(min_steps=500, max_epochs=1, batch_size=32)
+    assert MBPO("MlpPolicy", "Pendulum-v1", **TINY_SAC).model_kwargs == dict(probabilistic=False)
     # DynaDQN's defaults, with one key changed: the other defaults stay
     dqn = DynaDQN("MlpPolicy", "CartPole-v1", model_kwargs=dict(n_members=4))
     assert dqn.model_kwargs == dict(n_members=4, n_elites=3, hidden_sizes=(64, 64), termination_pos_weight=5.0)

@@ -26,8 +26,8 @@ Pendulum-v1:
   batch_size: 256
   gradient_steps: 5
   policy_kwargs: "dict(net_arch=[64, 64])"
-  model_kwargs: {n_members: 5, n_elites: 3, hidden_sizes: [64, 64]}
-  model_fit_kwargs: {max_epochs: 30}
+  model_kwargs: {n_members: 5, n_elites: 3, hidden_sizes: [64, 64], probabilistic: True}
+  model_fit_kwargs: {max_epochs: 30, min_steps: 0}
   model_train_freq: 250
   rollouts_per_step: 50
   rollout_schedule: [1, 1, 1, 1]
@@ -43,7 +43,8 @@ InvertedPendulum-v5:
   gradient_steps: 10
   target_entropy: -0.05
   policy_kwargs: "dict(net_arch=[256, 256])"
-  model_kwargs: {n_members: 7, n_elites: 5, hidden_sizes: [200, 200, 200, 200]}
+  model_kwargs: {n_members: 7, n_elites: 5, hidden_sizes: [200, 200, 200, 200], probabilistic: True}
+  model_fit_kwargs: {min_steps: 0}
   model_train_freq: 250
   rollouts_per_step: 400
   rollout_schedule: [1, 15, 1, 1]
@@ -63,7 +64,8 @@ Hopper-v5: &mujoco-defaults
   gradient_steps: 20
   target_entropy: -1
   policy_kwargs: "dict(net_arch=[256, 256])"
-  model_kwargs: {n_members: 7, n_elites: 5, hidden_sizes: [200, 200, 200, 200]}
+  model_kwargs: {n_members: 7, n_elites: 5, hidden_sizes: [200, 200, 200, 200], probabilistic: True}
+  model_fit_kwargs: {min_steps: 0}
   model_train_freq: 250
   rollouts_per_step: 400
   rollout_schedule: [20, 150, 1, 15]

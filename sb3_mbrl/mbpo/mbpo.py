@@ -37,9 +37,15 @@ class MBPO(ModelBasedMixin, SAC):
     :class:`~sb3_mbrl.common.model_based.ModelBasedMixin` (shared with DynaDQN; the schedule is its
     ``model_callbacks()``); SAC's ``train()`` is untouched.
 
-    Defaults follow the MBPO paper's configs (ensemble 7 / elites 5, ``model_train_freq=250``, 400 rollouts
-    per env step, ``real_ratio=0.05``, 20 gradient steps per env step, retain 1 epoch); per-task settings
-    (rollout schedule, learning starts, termination) belong in the rl-zoo YAML files.
+    The class defaults are chosen to work untuned on a small continuous-control env a user just wrote (measured on
+    six tasks against tuned SAC: ``benchmarks/mbpo_defaults.py``): the paper's ensemble of 7 with 5 elites,
+    ``model_train_freq=250``, 400 rollouts per env step of length 1, ``real_ratio=0.05`` and a model pool of one
+    epoch, with three changes that keep what the agent learned: a deterministic ensemble
+    (``model_kwargs=dict(probabilistic=False)``; the NLL head's mean drifts on new states), at least 500 gradient
+    steps per model fit (``model_fit_kwargs=dict(min_steps=500)``; early stopping on a small buffer stopped fits
+    after 12-48 steps and the collapses followed such fits), and 10 SAC updates per env step (the paper's
+    InvertedPendulum setting; half the CPU of 20). ``learning_starts=1000`` random steps (the paper's 5000 is
+    for MuJoCo locomotion). The MuJoCo entries of the rl-zoo YAML file keep the paper's settings.
 
     :param policy: The policy model to use: ``MlpPolicy`` (SAC's) or ``EnsembleCriticPolicy`` (its critics batched)
     :param env: The environment to learn from (if registered in Gym, can be str)
@@ -52,7 +58,8 @@ class MBPO(ModelBasedMixin, SAC):
     :param gamma: the discount factor
     :param train_freq: Run SAC's ``train()`` (its gradient steps) every ``train_freq`` steps (int or tuple of
         frequency and unit); the dynamics model has its own ``model_train_freq``
-    :param gradient_steps: SAC gradient steps after each rollout (MBPO: 20 per env step; -1: as many as steps)
+    :param gradient_steps: SAC gradient steps after each rollout (10 per env step; the MBPO paper: 10 for
+        InvertedPendulum, 20-40 for locomotion; -1: as many as steps)
     :param action_noise: the action noise type (None by default)
     :param replay_buffer_class: a subclass of :class:`ModelAugmentedReplayBuffer` (default: that class)
     :param replay_buffer_kwargs: keyword arguments of the replay buffer
@@ -74,12 +81,15 @@ class MBPO(ModelBasedMixin, SAC):
     :param model_kwargs: keyword arguments of the dynamics model, :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel`,
         under its own names (``n_members``, ``n_elites``, ``hidden_sizes``, ``activation``, ``learning_rate``,
         ``weight_decays``, ``probabilistic``, ``autocast_dtype``, ``obs_preprocess``, ...), merged over its defaults
-        (MBPO's model: 7 members, 5 elites, 4 hidden layers of 200 SiLU units, Adam 1e-3, MBPO's weight decays).
-        The spaces, the device and the reward/termination sources are set by MBPO (their own arguments below)
+        and :attr:`MODEL_DEFAULTS` (MBPO's model: 7 members, 5 elites, 4 hidden layers of 200 SiLU units, Adam 1e-3,
+        MBPO's weight decays; deterministic members: ``probabilistic=False``; pass ``probabilistic=True`` for the
+        paper's Gaussian NLL heads). The spaces, the device and the reward/termination sources are set by MBPO
+        (their own arguments below)
     :param model_fit_kwargs: keyword arguments of each model fit,
         :func:`~sb3_mbrl.common.models.fit_dynamics_model` (``batch_size``, ``holdout_ratio``, ``patience``,
-        ``max_epochs``, ``max_steps``, ``max_time_s``, ...), merged over its defaults (MBPO's: batch 256, 20 %
-        holdout, early stopping after 5 epochs without improvement)
+        ``max_epochs``, ``max_steps``, ``max_time_s``, ...), merged over its defaults and :attr:`MODEL_FIT_DEFAULTS`
+        (batch 256, 20 % holdout, early stopping after 5 epochs without improvement, but not before ``min_steps=500``
+        gradient steps)
     :param model_train_freq: env steps between model fits
     :param rollouts_per_step: imagined rollouts per env step (branched after each fit)
     :param rollout_schedule: ``[epoch_min, epoch_max, k_min, k_max]``: rollout length grows linearly from
@@ -111,10 +121,10 @@ class MBPO(ModelBasedMixin, SAC):
         "MlpPolicy": MlpPolicy,
         "EnsembleCriticPolicy": EnsembleCriticSACPolicy,
     }
-    # model_kwargs / model_fit_kwargs defaults (a user's keys are merged over them): the model's and the fit's own
-    # defaults are MBPO's
-    MODEL_DEFAULTS: ClassVar[dict[str, Any]] = {}
-    MODEL_FIT_DEFAULTS: ClassVar[dict[str, Any]] = {}
+    # model_kwargs / model_fit_kwargs defaults (a user's keys are merged over them) over the model's and the fit's own
+    # defaults (MBPO's): a deterministic ensemble, and fits of at least 500 steps (benchmarks/README.md, "MBPO stability")
+    MODEL_DEFAULTS: ClassVar[dict[str, Any]] = dict(probabilistic=False)
+    MODEL_FIT_DEFAULTS: ClassVar[dict[str, Any]] = dict(min_steps=500)
     replay_buffer: ModelAugmentedReplayBuffer  # as ModelBasedMixin declares it (SB3: ReplayBuffer | None)
 
     def __init__(
@@ -123,12 +133,12 @@ class MBPO(ModelBasedMixin, SAC):
         env: GymEnv | str,
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,
-        learning_starts: int = 5000,
+        learning_starts: int = 1000,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float = 0.99,
         train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 20,
+        gradient_steps: int = 10,
         action_noise: ActionNoise | None = None,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,

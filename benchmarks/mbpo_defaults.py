@@ -1,0 +1,252 @@
+"""
+MBPO with its class defaults, as a new user runs it, against tuned SB3 SAC at 5x the budget, on a task set.
+
+The MBPO issue's test of the defaults: ``MBPO("MlpPolicy", env_id, seed=k)`` plus only what a user must pass for
+their own env (the termination function they would write), no tuning. SAC uses rl-zoo3's tuned hyperparameters
+for the task where the zoo has them (Pendulum-v1: lr 1e-3), otherwise SB3's defaults with lr 1e-3 (the issue's rule).
+Both are evaluated deterministically on 10 episodes every 500 env steps; SAC runs 5x MBPO's budget.
+
+Per task the report gives, per seed: the first evaluation at or above 90 % of the way from the random policy's return
+to SAC's final return (SAC's final: the median over seeds of the mean of its last three evaluations), and the largest
+fall after first reaching it, in units of that return range (the issue's bound: 20 %). Then the median steps to the
+level, MBPO's over SAC's (the issue's bound: 1/3).
+
+Usage::
+
+    OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py --seeds 0 1 2 3 4 --jobs 2 --tag v1
+    python benchmarks/mbpo_defaults.py --report --tag v1
+
+Each (task, algorithm, seed) is one process writing ``results/mbpo_defaults/<tag>/<env>/<algo>_seed<k>.json``;
+``--report`` writes ``results/mbpo_defaults_<tag>.json`` and ``.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results"
+
+# MBPO's budget per task (env steps); SAC gets SAC_FACTOR times as many
+TASKS: dict[str, int] = {
+    "Pendulum-v1": 2500,
+    "InvertedPendulum-v5": 3000,
+    "InvertedDoublePendulum-v5": 3000,
+    "Reacher-v5": 2500,
+    "PointReach-v0": 2500,
+    "BallBeam-v0": 2000,
+}
+SAC_FACTOR = 5
+# rl-zoo3's sac.yml has Pendulum-v1 (lr 1e-3); the others have no zoo entry: lr 1e-3 (SB3 defaults otherwise)
+SAC_KWARGS: dict[str, dict] = {env_id: dict(learning_rate=1e-3) for env_id in TASKS}
+
+
+def user_kwargs(env_id: str) -> dict:
+    """What a user passes for their own env: the termination function they wrote (the gym tasks are registered)."""
+    import custom_envs
+
+    if env_id == "PointReach-v0":
+        return dict(termination_fn=custom_envs.point_reach_termination)
+    if env_id == "BallBeam-v0":
+        return dict(termination_fn=custom_envs.ball_beam_termination)
+    return {}
+
+
+def machine() -> dict:
+    import torch as th
+
+    return {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
+            "torch": th.__version__, "threads": th.get_num_threads()}
+
+
+def random_return(env_id: str, episodes: int = 20) -> float:
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    env.action_space.seed(0)
+    total = []
+    for ep in range(episodes):
+        env.reset(seed=20_000 + ep)
+        done, ret = False, 0.0
+        while not done:
+            _, r, terminated, truncated, _ = env.step(env.action_space.sample())
+            ret += float(r)
+            done = terminated or truncated
+        total.append(ret)
+    return float(np.mean(total))
+
+
+def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overrides: dict) -> None:
+    import gymnasium as gym
+    import torch as th
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from sb3_mbrl import MBPO
+
+    th.set_num_threads(1)
+    warnings.filterwarnings("ignore", message=r".*before learning_starts")  # the first evaluations come before it
+    steps = TASKS[env_id] * (SAC_FACTOR if algo == "sac" else 1)
+    if algo == "mbpo":
+        kwargs = {**user_kwargs(env_id), **overrides}
+        model = MBPO("MlpPolicy", env_id, seed=seed, **kwargs)
+        settings = {"learning_starts": model.learning_starts, "gradient_steps": model.gradient_steps,
+                    "real_ratio": model.real_ratio, "model_kwargs": model.model_kwargs,
+                    "model_fit_kwargs": model.model_fit_kwargs, "rollout_schedule": model.rollout_schedule,
+                    "overrides": overrides}
+    else:
+        kwargs = dict(SAC_KWARGS[env_id])
+        model = SAC("MlpPolicy", env_id, seed=seed, **kwargs)
+        settings = kwargs
+    eval_env = gym.make(env_id)
+    eval_env.reset(seed=10_000 + seed)
+    curve, cpu = [], []
+    start, cpu_start = time.perf_counter(), time.process_time()
+    while model.num_timesteps < steps:
+        model.learn(eval_every, reset_num_timesteps=model.num_timesteps == 0)
+        returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True, warn=False,
+                                     return_episode_rewards=True)
+        curve.append([model.num_timesteps, float(np.mean(returns)), float(np.std(returns))])
+        cpu.append(time.process_time() - cpu_start)
+        print(f"{env_id} {algo} seed {seed} step {model.num_timesteps}: {curve[-1][1]:.1f} "
+              f"({time.perf_counter() - start:.0f} s)", flush=True)
+        out.write_text(json.dumps({
+            "env": env_id, "algo": algo, "seed": seed, "settings": {k: str(v) for k, v in settings.items()},
+            "curve": curve, "cpu_s": cpu, "cpu_s_per_env_step": cpu[-1] / model.num_timesteps,
+            "machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        }, indent=1))
+
+
+def first_at(curve: list, level: float) -> int | None:
+    return next((int(s) for s, m, _ in curve if m >= level), None)
+
+
+def report(tag: str, command: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder = RESULTS / "mbpo_defaults" / tag
+    envs = [e for e in TASKS if (folder / e).is_dir()]
+    summary: dict = {"benchmark": "mbpo_class_defaults_vs_sac", "tag": tag, "command": command, "sac_factor": SAC_FACTOR,
+                     "date": datetime.datetime.now().isoformat(timespec="seconds"), "tasks": {}}
+    fig, axes = plt.subplots(2, (len(envs) + 1) // 2, figsize=(4.5 * ((len(envs) + 1) // 2), 7.5), squeeze=False)
+    for ax, env_id in zip(axes.flat, envs, strict=False):
+        runs = [json.loads(p.read_text()) for p in sorted((folder / env_id).glob("*.json"))]
+        by_algo = {a: sorted([r for r in runs if r["algo"] == a], key=lambda r: r["seed"]) for a in ("mbpo", "sac")}
+        low = random_return(env_id)
+        sac_final = float(np.median([np.mean([c[1] for c in r["curve"][-3:]]) for r in by_algo["sac"]])) \
+            if by_algo["sac"] else None
+        entry: dict = {"random_return": low, "sac_final": sac_final, "mbpo_budget": TASKS[env_id], "algos": {}}
+        if sac_final is not None:
+            span = sac_final - low
+            level = low + 0.9 * span
+            entry["level_90"] = level
+        for algo, color in (("mbpo", "tab:blue"), ("sac", "tab:orange")):
+            if not by_algo[algo]:
+                continue
+            per_seed = {}
+            for r in by_algo[algo]:
+                curve = r["curve"]
+                e: dict = {"final": curve[-1][1], "steps": curve[-1][0], "cpu_s_per_env_step": r["cpu_s_per_env_step"]}
+                if sac_final is not None:
+                    first = first_at(curve, level)
+                    e["first_at_level"] = first
+                    if first is not None:
+                        after = [m for s, m, _ in curve if s >= first]
+                        peak_fall = max(max(after[: i + 1]) - m for i, m in enumerate(after))
+                        e["largest_fall_after_level_frac"] = float(peak_fall / span) if span > 0 else None
+                per_seed[r["seed"]] = e
+                c = np.array(curve)
+                ax.plot(c[:, 0], c[:, 1], color=color, alpha=0.35, lw=1)
+            firsts = [e.get("first_at_level") for e in per_seed.values()]
+            n = min(len(r["curve"]) for r in by_algo[algo])
+            grid = np.array(by_algo[algo][0]["curve"])[:n, 0]
+            med = np.median([np.array(r["curve"])[:n, 1] for r in by_algo[algo]], axis=0)
+            ax.plot(grid, med, color=color, lw=2.2, label=f"{algo.upper()} ({len(per_seed)} seeds)")
+            entry["algos"][algo] = {
+                "per_seed": per_seed, "settings": by_algo[algo][0]["settings"],
+                "median_first_at_level": float(np.median([f if f is not None else np.inf for f in firsts]))
+                if sac_final is not None else None,
+                "seeds_reaching_level": sum(f is not None for f in firsts),
+            }
+            summary["machine"] = by_algo[algo][0]["machine"]
+        if "mbpo" in entry["algos"] and "sac" in entry["algos"] and sac_final is not None:
+            m, s = entry["algos"]["mbpo"]["median_first_at_level"], entry["algos"]["sac"]["median_first_at_level"]
+            entry["steps_ratio_mbpo_over_sac"] = float(m / s) if np.isfinite(m) and np.isfinite(s) else None
+            falls = [e.get("largest_fall_after_level_frac") for e in entry["algos"]["mbpo"]["per_seed"].values()]
+            entry["mbpo_max_fall_frac"] = max((f for f in falls if f is not None), default=None)
+            ax.axhline(level, color="gray", ls="--", lw=1)
+        ax.axvline(TASKS[env_id], color="tab:blue", ls=":", lw=1)
+        ax.set_xscale("log")
+        ax.set_title(env_id, fontsize=10)
+        ax.set_xlabel("env steps (log)")
+        ax.legend(fontsize=8)
+        summary["tasks"][env_id] = entry
+    for ax in list(axes.flat)[len(envs):]:
+        ax.axis("off")
+    fig.suptitle(f"MBPO class defaults vs SAC (lr 1e-3) at {SAC_FACTOR}x the steps [{tag}]")
+    fig.tight_layout()
+    fig.savefig(RESULTS / f"mbpo_defaults_{tag}.png", dpi=90)
+    (RESULTS / f"mbpo_defaults_{tag}.json").write_text(json.dumps(summary, indent=1))
+    for env_id, e in summary["tasks"].items():
+        print(env_id, {k: v for k, v in e.items() if k != "algos"},
+              {a: (v["median_first_at_level"], v["seeds_reaching_level"]) for a, v in e["algos"].items()})
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", nargs="+", default=list(TASKS))
+    parser.add_argument("--algos", nargs="+", default=["mbpo", "sac"])
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--eval-every", type=int, default=500)
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--override", default="{}", help="JSON dict of MBPO keyword overrides (an ablation)")
+    parser.add_argument("--tag", default="defaults")
+    parser.add_argument("--report", action="store_true")
+    parser.add_argument("--_run", nargs=3, metavar=("ENV", "ALGO", "SEED"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    sys.path.insert(0, str(HERE))
+    import custom_envs
+
+    custom_envs.register_custom_envs()
+    command = "OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py " + " ".join(sys.argv[1:])
+    if args.report:
+        report(args.tag, command)
+        return
+    if args._run:
+        env_id, algo, seed = args._run[0], args._run[1], int(args._run[2])
+        folder = RESULTS / "mbpo_defaults" / args.tag / env_id
+        folder.mkdir(parents=True, exist_ok=True)
+        run_one(env_id, algo, seed, args.eval_every, folder / f"{algo}_seed{seed}.json", json.loads(args.override))
+        return
+    # the longest runs first, so that the last ones to finish are short
+    jobs = sorted(((e, a, s) for s in args.seeds for e in args.envs for a in args.algos),
+                  key=lambda j: (j[2], j[1] != "mbpo", -TASKS[j[0]]))
+    running: list[subprocess.Popen] = []
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for env_id, algo, seed in jobs:
+        while len(running) >= args.jobs:
+            running = [p for p in running if p.poll() is None]
+            time.sleep(1)
+        cmd = [sys.executable, __file__, "--eval-every", str(args.eval_every), "--override", args.override,
+               "--tag", args.tag, "--_run", env_id, algo, str(seed)]
+        running.append(subprocess.Popen(cmd, env=env))
+    for p in running:
+        p.wait()
+
+
+if __name__ == "__main__":
+    main()
