@@ -14,6 +14,7 @@ from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPr
 from sb3_mbrl.dyna_dqn import DynaDQN
 from sb3_mbrl.dyna_q import DynaQ
 from sb3_mbrl.mbpo import MBPO
+from sb3_mbrl.mcts import MCTSPolicy
 from sb3_mbrl.pets import PETS, MPCPolicy
 
 # Read version from file
@@ -27,6 +28,7 @@ __all__ = [
     "DynaDQN",
     "PETS",
     "MPCPolicy",
+    "MCTSPolicy",
     "DiagnosticsCallback",
     "DynamicsModelSaveMixin",
     "EnsembleDynamicsModel",

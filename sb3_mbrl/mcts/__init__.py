@@ -1,0 +1,3 @@
+from sb3_mbrl.mcts.policies import MCTSPolicy
+
+__all__ = ["MCTSPolicy"]
