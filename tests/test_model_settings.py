@@ -43,7 +43,7 @@ def test_model_settings_survive_save_load(tmp_path):
     model.save(tmp_path / "m")
     loaded = MBPO.load(tmp_path / "m", env=gym.make("Pendulum-v1"))
     assert loaded.dynamics_model.n_members == 2 and list(loaded.model_kwargs["hidden_sizes"]) == [8]
-    assert loaded.model_fit_kwargs == dict(max_epochs=1)
+    assert loaded.model_fit_kwargs == dict(min_steps=500, max_epochs=1)  # the user's key over MBPO's default
     loaded.learn(60, reset_num_timesteps=False)  # continues with the same settings
     assert loaded.num_timesteps == 120
 
