@@ -57,9 +57,16 @@ class AsymmetricBoxEnv(gym.Env):
 
 
 def inverted_pendulum_planning_reward(obs, action, next_obs):
-    """The env's alive bonus minus penalties on the pole angle and the cart position (see benchmarks/pets_returns.py)."""
+    """
+    The env's alive bonus minus penalties on the pole angle, the cart position and the cart velocity.
+
+    benchmarks/pets_returns.py penalises the angle and the position only; with this test's cheaper planner (the
+    elites' mean, 1 particle, 20 steps = 0.8 s ahead) that let the cart swing slowly further out until it reached the
+    end of its rail (|x| = 1, the slider's range), where it stops and the pole falls: on one seed or another,
+    depending on the CPU's float rounding. The velocity term damps that swing.
+    """
     alive = (~tasks.inverted_pendulum_termination(obs, action, next_obs)).to(next_obs.dtype)
-    return alive * (1.0 - next_obs[..., 1] ** 2 - next_obs[..., 0] ** 2)
+    return alive * (1.0 - next_obs[..., 1] ** 2 - next_obs[..., 0] ** 2 - 0.1 * next_obs[..., 2] ** 2)
 
 
 def test_learns_inverted_pendulum():
@@ -78,8 +85,9 @@ def test_learns_inverted_pendulum():
         seed=0,
     )
     model.learn(400)
-    # the first planned episodes fail quickly: the 400 steps are about 8 random and a few planned episodes
-    assert len(model.ep_info_buffer) >= 10
+    # the first planned episodes fail quickly: the 400 steps are about 7 random and a few planned episodes (a count
+    # of episodes, not a cap on learning speed: a seed whose planned episodes get long early ends fewer)
+    assert len(model.ep_info_buffer) >= 8
     eval_env = gym.make("InvertedPendulum-v5", max_episode_steps=200)
     eval_env.reset(seed=123)
     returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=2, deterministic=True, return_episode_rewards=True)
