@@ -26,7 +26,6 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -34,6 +33,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from mbpo_benchmark import first_at, machine  # the same results format as the MBPO-vs-SAC benchmark
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -61,13 +61,6 @@ def user_kwargs(env_id: str) -> dict:
     if env_id == "BallBeam-v0":
         return dict(termination_fn=custom_envs.ball_beam_termination)
     return {}
-
-
-def machine() -> dict:
-    import torch as th
-
-    return {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-            "torch": th.__version__, "threads": th.get_num_threads()}
 
 
 def random_return(env_id: str, episodes: int = 20) -> float:
@@ -126,10 +119,6 @@ def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overr
             "curve": curve, "cpu_s": cpu, "cpu_s_per_env_step": cpu[-1] / model.num_timesteps,
             "machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
         }, indent=1))
-
-
-def first_at(curve: list, level: float) -> int | None:
-    return next((int(s) for s, m, _ in curve if m >= level), None)
 
 
 def report(tag: str, command: str) -> None:

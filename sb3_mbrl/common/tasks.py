@@ -158,6 +158,13 @@ def check_fn_output(
     return out
 
 
+def _uniform_in_box(space: gym.spaces.Box, batch_shape: tuple[int, ...], generator: np.random.Generator) -> np.ndarray:
+    """Uniform samples of shape ``(*batch_shape, *space.shape)`` within the Box, its infinite bounds taken as -1 / 1."""
+    low = np.nan_to_num(space.low.astype(np.float64), neginf=-1.0)
+    high = np.nan_to_num(space.high.astype(np.float64), posinf=1.0)
+    return generator.uniform(np.minimum(low, high), np.maximum(low, high), size=(*batch_shape, *space.shape))
+
+
 def probe_task_fn(fn: Callable | None, observation_space: gym.Space, action_space: gym.Space, name: str, kind: str) -> None:
     """
     Call a user reward or termination function once, at construction, on a small batch drawn from the spaces, and
@@ -174,14 +181,9 @@ def probe_task_fn(fn: Callable | None, observation_space: gym.Space, action_spac
         return
     batch = 8
     generator = np.random.default_rng(0)
-    low = np.nan_to_num(observation_space.low.astype(np.float64), neginf=-1.0)
-    high = np.nan_to_num(observation_space.high.astype(np.float64), posinf=1.0)
-    low, high = np.minimum(low, high), np.maximum(low, high)
-    obs = th.as_tensor(generator.uniform(low, high, size=(2, batch, *observation_space.shape)), dtype=th.float32)
+    obs = th.as_tensor(_uniform_in_box(observation_space, (2, batch), generator), dtype=th.float32)
     if isinstance(action_space, gym.spaces.Box):
-        a_low = np.nan_to_num(action_space.low.astype(np.float64), neginf=-1.0)
-        a_high = np.nan_to_num(action_space.high.astype(np.float64), posinf=1.0)
-        action = th.as_tensor(generator.uniform(a_low, a_high, size=(batch, *action_space.shape)), dtype=th.float32)
+        action = th.as_tensor(_uniform_in_box(action_space, (batch,), generator), dtype=th.float32)
     elif isinstance(action_space, gym.spaces.Discrete):  # one-hot, as the dynamics model passes them
         action = th.nn.functional.one_hot(th.as_tensor(generator.integers(action_space.n, size=batch)),
                                           int(action_space.n)).float()
