@@ -56,7 +56,7 @@ def edge_value(obs: np.ndarray) -> float:
     return max(0.0, 1.0 - abs(ahead) / X_THRESHOLD) / (1.0 - GAMMA)
 
 
-BASE = dict(num_simulations=50, selection="ucb1", gamma=GAMMA, rollout_depth=20)
+BASE = dict(n_simulations=50, selection="ucb1", gamma=GAMMA, rollout_depth=20)
 VARIANTS: dict[str, dict[str, Any]] = {
     "uct": dict(BASE),
     "uct_edge_value": dict(BASE, value_fn=edge_value),
@@ -72,7 +72,7 @@ def machine() -> dict:
 def run_seed(variant: str, seed: int, episodes: int, simulations: int) -> dict:
     env = Monitor(gym.make(ENV_ID))
     env.reset(seed=seed)
-    kwargs = dict(VARIANTS[variant], num_simulations=simulations)
+    kwargs = dict(VARIANTS[variant], n_simulations=simulations)
     policy = MCTSPolicy(env.observation_space, env.action_space, mcts_kwargs=kwargs, seed=seed)
     policy.set_env(env)
     start = time.perf_counter()
@@ -110,7 +110,7 @@ def plot(summary: dict, path: Path) -> None:
     ax.set_xticks(range(len(seeds)), [f"seed {s}" for s in seeds])
     ax.set_ylabel("return (bars: mean of the episodes, dots: episodes)")
     ax.set_ylim(0, 520)
-    ax.set_title(f"MCTS, known {ENV_ID} simulator, {summary['settings']['num_simulations']} simulations per step")
+    ax.set_title(f"MCTS, known {ENV_ID} simulator, {summary['settings']['n_simulations']} simulations per step")
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -133,7 +133,7 @@ def main() -> None:
         "machine": machine(),
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "target_mean_return": TARGET,
-        "settings": {"num_simulations": args.simulations, "episodes_per_seed": args.episodes, "seeds": args.seeds,
+        "settings": {"n_simulations": args.simulations, "episodes_per_seed": args.episodes, "seeds": args.seeds,
                      "deterministic": True, "max_episode_steps": 500},
         "variants": {},
     }
@@ -147,7 +147,7 @@ def main() -> None:
         means = [r["mean_return"] for r in runs]
         summary["variants"][variant] = {
             "mcts_kwargs": {k: (v.__name__ if callable(v) else v) for k, v in VARIANTS[variant].items()}
-            | {"num_simulations": args.simulations},
+            | {"n_simulations": args.simulations},
             "per_seed": runs,
             "mean_return": float(np.mean(means)),
             "min_seed_mean_return": float(np.min(means)),

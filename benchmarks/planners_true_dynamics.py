@@ -100,9 +100,9 @@ def make_planner(name, env, horizon, seed):
     g = th.Generator().manual_seed(seed)
     low, high = env.action_space.low, env.action_space.high
     if name == "cem":
-        return CEMOptimizer(low, high, horizon=horizon, population_size=400, num_elites=40, iterations=5, generator=g)
+        return CEMOptimizer(low, high, horizon=horizon, population_size=400, n_elites=40, iterations=5, generator=g)
     if name == "icem":
-        return ICEMOptimizer(low, high, horizon=horizon, population_size=200, num_elites=20, iterations=3, generator=g)
+        return ICEMOptimizer(low, high, horizon=horizon, population_size=200, n_elites=20, iterations=3, generator=g)
     if name == "mppi":
         return MPPIOptimizer(low, high, horizon=horizon, population_size=400, iterations=3, temperature=0.5, generator=g)
     return RandomShootingOptimizer(low, high, horizon=horizon, population_size=2000, generator=g)

@@ -31,9 +31,9 @@ PINNED_HYPERPARAMS: set[str] = set()
 SearchSpace = Sequence[tuple[str, tuple[str, ...], Callable[[Any, dict[str, Any]], Any]]]
 
 
-def _elites(ensemble_size: int) -> int:
+def _elites(n_members: int) -> int:
     """MBPO's 5 elites of 7 members, kept in proportion for other ensemble sizes."""
-    return max(1, round(ensemble_size * 5 / 7))
+    return max(1, round(n_members * 5 / 7))
 
 
 def _convert_common(params: dict[str, Any]) -> dict[str, Any]:
@@ -49,8 +49,8 @@ def _convert_common(params: dict[str, Any]) -> dict[str, Any]:
     model_kwargs: dict[str, Any] = {}
     if "model_arch" in hyperparams:
         model_kwargs["hidden_sizes"] = list(MODEL_ARCHS[hyperparams.pop("model_arch")])
-    if "ensemble_size" in hyperparams:
-        model_kwargs["n_members"] = hyperparams.pop("ensemble_size")
+    if "n_members" in hyperparams:
+        model_kwargs["n_members"] = hyperparams.pop("n_members")
         model_kwargs["n_elites"] = _elites(model_kwargs["n_members"])
     if model_kwargs:
         hyperparams["model_kwargs"] = model_kwargs
@@ -150,7 +150,7 @@ DYNA_DQN_SPACE: SearchSpace = (
     ("exploration_final_eps", ("exploration_final_eps",), _float("exploration_final_eps", 0.0, 0.2)),
     ("target_update_interval", ("target_update_interval",), _int("target_update_interval", 1, 1000, log=True)),
     ("net_arch", ("policy_kwargs",), _categorical("net_arch", list(NET_ARCHS))),
-    ("ensemble_size", ("model_kwargs",), _categorical("ensemble_size", [3, 5, 7])),
+    ("n_members", ("model_kwargs",), _categorical("n_members", [3, 5, 7])),
     ("model_arch", ("model_kwargs",), _categorical("model_arch", ["small", "medium"])),
     ("model_train_freq", ("model_train_freq",), _categorical("model_train_freq", [64, 128, 256, 512])),
     ("rollouts_per_step", ("rollouts_per_step",), _categorical("rollouts_per_step", [5, 10, 20, 50])),
@@ -195,7 +195,7 @@ PETS_SPACE: SearchSpace = (
     ("propagation", ("propagation",), _categorical("propagation", ["fixed", "random"])),
     ("population_size", ("planner_kwargs",), _categorical("population_size", [100, 200, 400, 500])),
     ("iterations", ("planner_kwargs",), _int("iterations", 2, 6)),
-    ("ensemble_size", ("model_kwargs",), _categorical("ensemble_size", [5, 7])),
+    ("n_members", ("model_kwargs",), _categorical("n_members", [5, 7])),
     ("model_arch", ("model_kwargs",), _categorical("model_arch", ["medium", "big", "wide"])),
     ("model_max_epochs", ("model_fit_kwargs",), _categorical("model_max_epochs", [5, 10, 25, 50])),
 )

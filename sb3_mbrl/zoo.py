@@ -36,6 +36,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import yaml
 
@@ -260,7 +261,17 @@ def train(argv: Sequence[str]) -> None:
             "but rl-zoo3's report (trials csv/pkl) will be skipped. `pip install pandas` to get it."
         )
     try:
-        _run_rl_zoo(zoo_train, "sb3-mbrl train", full_argv)
+        if _scan(argv).eval_freq is None:
+            # our default evaluation frequency: no evaluations of the random warm-up (rl-zoo3 builds its
+            # EvalCallback by this module-level name; a user's --eval-freq keeps rl-zoo3's own callback)
+            import rl_zoo3.exp_manager
+
+            from sb3_mbrl.common.callbacks import EvalAfterLearningStartsCallback
+
+            with mock.patch.object(rl_zoo3.exp_manager, "EvalCallback", EvalAfterLearningStartsCallback):
+                _run_rl_zoo(zoo_train, "sb3-mbrl train", full_argv)
+        else:
+            _run_rl_zoo(zoo_train, "sb3-mbrl train", full_argv)
     except ImportError as err:
         # rl-zoo3 writes its report with study.trials_dataframe() after the study, which needs pandas
         if optimizing and "pandas" in str(err):

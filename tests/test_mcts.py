@@ -60,8 +60,8 @@ TWO_STEP = {
 DISCRETE2 = spaces.Discrete(2)
 
 
-def search(transitions: dict, num_simulations: int, **kwargs: Any):
-    mcts = MCTS(TableModel(transitions), DISCRETE2, num_simulations=num_simulations, rollout_depth=0, seed=0, **kwargs)
+def search(transitions: dict, n_simulations: int, **kwargs: Any):
+    mcts = MCTS(TableModel(transitions), DISCRETE2, n_simulations=n_simulations, rollout_depth=0, seed=0, **kwargs)
     return mcts.search("s")
 
 
@@ -76,9 +76,9 @@ def test_ucb1_bandit_by_hand():
     # sim 4: 1 + sqrt(2 ln 3 / 2) = 2.05 > sqrt(2 ln 3) = 1.48; sim 5: 1.96 > 1.67; sim 6: 1 + sqrt(2 ln 5 / 4) = 1.90
     # > sqrt(2 ln 5) = 1.79; sim 7: 1 + sqrt(2 ln 6 / 5) = 1.85 < sqrt(2 ln 6) = 1.89: the bad arm again
     expected = {1: [1, 0], 2: [1, 1], 3: [2, 1], 4: [3, 1], 5: [4, 1], 6: [5, 1], 7: [5, 2]}
-    for num_simulations, counts in expected.items():
-        result = search(BANDIT, num_simulations)
-        assert result.visit_counts.tolist() == counts, num_simulations
+    for n_simulations, counts in expected.items():
+        result = search(BANDIT, n_simulations)
+        assert result.visit_counts.tolist() == counts, n_simulations
     assert result.action == 0
     assert result.root_value == pytest.approx(5 / 7, abs=1e-12)
     assert result.q_values.tolist() == [1.0, 0.0]
@@ -117,12 +117,12 @@ def test_rollout_and_value_fn_evaluate_new_nodes():
     # one step to "a" (reward 1), then the value function: Q = 1 + gamma * value_fn("a")
     model = TableModel({"s": {0: ("a", 1.0, False), 1: ("b", 0.0, False)}})
     values = {"a": 2.0, "b": 10.0}
-    mcts = MCTS(model, DISCRETE2, num_simulations=2, rollout_depth=0, gamma=0.5, value_fn=values.__getitem__, seed=0)
+    mcts = MCTS(model, DISCRETE2, n_simulations=2, rollout_depth=0, gamma=0.5, value_fn=values.__getitem__, seed=0)
     result = mcts.search("s")
     assert result.q_values.tolist() == [1.0 + 0.5 * 2.0, 0.0 + 0.5 * 10.0]
     # a rollout of 2 steps in a chain of reward-1 steps, discounted: 1 + 0.5 = 1.5, then value_fn * 0.5^2
     chain = TableModel({"s": {0: ("s", 1.0, False), 1: ("s", 1.0, False)}})
-    mcts = MCTS(chain, DISCRETE2, num_simulations=1, rollout_depth=2, gamma=0.5, value_fn=lambda obs: 4.0, seed=0)
+    mcts = MCTS(chain, DISCRETE2, n_simulations=1, rollout_depth=2, gamma=0.5, value_fn=lambda obs: 4.0, seed=0)
     result = mcts.search("s")
     assert result.q_values[0] == 1.0 + 0.5 * (1.0 + 0.5 * 1.0 + 0.25 * 4.0)
 
@@ -164,13 +164,13 @@ def test_temperature_zero_picks_most_visited_and_seeded_ties():
     equal = {"s": {0: ("a", 1.0, True), 1: ("b", 1.0, True)}}
     actions = []
     for seed in range(12):
-        runs = [MCTS(TableModel(equal), DISCRETE2, num_simulations=4, rollout_depth=0, seed=seed).search("s") for _ in "ab"]
+        runs = [MCTS(TableModel(equal), DISCRETE2, n_simulations=4, rollout_depth=0, seed=seed).search("s") for _ in "ab"]
         assert runs[0].visit_counts.tolist() == [2, 2]
         assert runs[0].action == runs[1].action  # same seed, same choice
         actions.append(runs[0].action)
     assert set(actions) == {0, 1}
     # temperature 1 samples in proportion to the visits (5, 2): both actions come up
-    mcts = MCTS(TableModel(BANDIT), DISCRETE2, num_simulations=7, rollout_depth=0, seed=0)
+    mcts = MCTS(TableModel(BANDIT), DISCRETE2, n_simulations=7, rollout_depth=0, seed=0)
     sampled = [mcts.search("s", temperature=1.0).action for _ in range(30)]
     assert set(sampled) == {0, 1} and sampled.count(0) > sampled.count(1)
 
@@ -178,7 +178,7 @@ def test_temperature_zero_picks_most_visited_and_seeded_ties():
 def test_dirichlet_noise_changes_root_priors_only_and_is_seeded():
     def run(seed: int, noise: bool = True):
         mcts = MCTS(
-            TableModel(TWO_STEP), DISCRETE2, num_simulations=8, rollout_depth=0, selection="puct", dirichlet_alpha=0.3,
+            TableModel(TWO_STEP), DISCRETE2, n_simulations=8, rollout_depth=0, selection="puct", dirichlet_alpha=0.3,
             exploration_fraction=0.25, seed=seed,
         )
         return mcts.search("s", add_exploration_noise=noise).root
@@ -250,7 +250,7 @@ def test_env_simulator_deepcopy_fallback_and_unsnapshotable_env():
     env.reset()
     simulator = EnvSimulator(env)
     assert simulator.mode == "deepcopy"
-    result = MCTS(simulator, env.action_space, num_simulations=20, rollout_depth=3, seed=0).search(0)
+    result = MCTS(simulator, env.action_space, n_simulations=20, rollout_depth=3, seed=0).search(0)
     assert result.action == 1 and env.position == 0
 
     class Locked(Custom):
@@ -293,7 +293,7 @@ def test_mcts_solves_a_small_maze_in_the_optimal_number_of_steps(seed):
     simulator = EnvSimulator(env)
     assert simulator.spec is not None and simulator.spec.attributes == ("_position", "total_steps")
     # the reward is 1 at the goal only: the discount makes the shorter path worth more (0.95^4 vs 0.95^6 for a detour)
-    mcts = MCTS(simulator, env.action_space, num_simulations=400, rollout_depth=10, gamma=0.95, c_uct=1.0, seed=seed)
+    mcts = MCTS(simulator, env.action_space, n_simulations=400, rollout_depth=10, gamma=0.95, c_uct=1.0, seed=seed)
     steps, terminated, truncated = 0, False, False
     while not (terminated or truncated):
         obs, reward, terminated, truncated, _ = env.step(mcts.search(obs).action)
@@ -316,7 +316,7 @@ def test_dynamics_model_simulator_uses_the_known_termination():
     assert next_state.shape == (1, 4) and isinstance(reward, float) and isinstance(terminated, bool)
     _, _, terminated = simulator.step(simulator.root(np.array([3.0, 0.0, 0.0, 0.0], dtype=np.float32)), 0)
     assert terminated  # |x| > 2.4 whatever the untrained model predicts (it predicts small changes)
-    result = MCTS(simulator, DISCRETE2, num_simulations=6, rollout_depth=2, seed=0).search(np.zeros(4, dtype=np.float32))
+    result = MCTS(simulator, DISCRETE2, n_simulations=6, rollout_depth=2, seed=0).search(np.zeros(4, dtype=np.float32))
     assert result.visit_counts.sum() == 6 and result.stats["model_steps"] > 6
     assert simulator.observation(next_state).shape == (4,)
 
@@ -327,7 +327,7 @@ def test_dynamics_model_simulator_uses_the_known_termination():
 def test_policy_balances_cartpole_with_evaluate_policy():
     env = Monitor(gym.make("CartPole-v1", max_episode_steps=200))
     env.reset(seed=0)
-    policy = MCTSPolicy(env.observation_space, env.action_space, mcts_kwargs=dict(num_simulations=30, rollout_depth=7))
+    policy = MCTSPolicy(env.observation_space, env.action_space, mcts_kwargs=dict(n_simulations=30, rollout_depth=7))
     policy.set_env(env)
     logger = configure(None, [""])
     policy.set_logger(logger)
@@ -343,7 +343,7 @@ def test_policy_same_seed_same_actions():
         obs, _ = env.reset(seed=0)
         policy = MCTSPolicy(
             env.observation_space, env.action_space, model=EnvSimulator(env), seed=seed,
-            mcts_kwargs=dict(num_simulations=8, rollout_depth=5, temperature=1.0, selection="puct", dirichlet_alpha=0.3),
+            mcts_kwargs=dict(n_simulations=8, rollout_depth=5, temperature=1.0, selection="puct", dirichlet_alpha=0.3),
         )
         taken = []
         for _ in range(15):
@@ -362,7 +362,7 @@ def test_policy_with_vec_env_binds_one_simulator_per_env():
     vec_env = DummyVecEnv([lambda: gym.make("CartPole-v1", max_episode_steps=5)] * 2)
     vec_env.seed(0)
     obs = vec_env.reset()
-    policy = MCTSPolicy(vec_env.observation_space, vec_env.action_space, mcts_kwargs=dict(num_simulations=4, rollout_depth=2))
+    policy = MCTSPolicy(vec_env.observation_space, vec_env.action_space, mcts_kwargs=dict(n_simulations=4, rollout_depth=2))
     policy.set_env(vec_env)
     actions, _ = policy.predict(obs, deterministic=True)
     assert actions.shape == (2,)
@@ -376,7 +376,7 @@ def test_policy_with_a_learned_model_is_a_plain_sb3_policy():
     model = EnsembleDynamicsModel(obs_space, DISCRETE2, n_members=2, n_elites=1, hidden_sizes=(8,), device="cpu")
     policy = MCTSPolicy(
         obs_space, DISCRETE2, model=DynamicsModelSimulator(model, "CartPole-v1"),
-        mcts_kwargs=dict(num_simulations=4, rollout_depth=1),
+        mcts_kwargs=dict(n_simulations=4, rollout_depth=1),
     )
     actions, _ = policy.predict(np.zeros((3, 4), dtype=np.float32), deterministic=True)  # one model for every row
     assert actions.shape == (3,) and set(actions.tolist()) <= {0, 1}

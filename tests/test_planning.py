@@ -59,7 +59,7 @@ QUADRATIC_SETTINGS = {
     "cem": (dict(population_size=300, iterations=10, alpha=0.3), 0.03),
     "cem_clipped": (dict(population_size=200, iterations=10), 0.02),
     "cem_bounds": (dict(population_size=200, iterations=10), 0.02),
-    "icem": (dict(population_size=300, num_elites=30, iterations=10, alpha=0.3, min_population=150), 0.04),
+    "icem": (dict(population_size=300, n_elites=30, iterations=10, alpha=0.3, min_population=150), 0.04),
     "mppi": (dict(population_size=200, iterations=15, temperature=0.05, noise_std=0.05), 0.05),
     # random shooting cannot refine: the best of 20000 uniform samples in 6 dimensions, checked on its norm
     "rs": (dict(population_size=20000), None),
@@ -84,7 +84,7 @@ def test_quadratic_optimum(name):
 
 
 def test_icem_best_sequence_and_decay():
-    opt = make_optimizer("icem", horizon=3, population_size=100, num_elites=10, iterations=4, keep_elite_fraction=0.3)
+    opt = make_optimizer("icem", horizon=3, population_size=100, n_elites=10, iterations=4, keep_elite_fraction=0.3)
     sizes = []
 
     def objective(actions):
@@ -97,7 +97,7 @@ def test_icem_best_sequence_and_decay():
     # the returned plan is the best sequence evaluated
     assert math.isclose(quadratic(A_STAR)(plan[None]).item(), opt.last_stats["best_return"], rel_tol=1e-5)
     # the population never shrinks below min_population
-    opt = make_optimizer("icem", horizon=3, population_size=100, num_elites=10, iterations=8, min_population=40)
+    opt = make_optimizer("icem", horizon=3, population_size=100, n_elites=10, iterations=8, min_population=40)
     assert [opt.population_at(i) for i in range(8)] == [100, 80, 64, 51, 41, 40, 40, 40]
 
 
@@ -119,7 +119,7 @@ POINT_MASS_SETTINGS = {
     "cem": dict(population_size=100, iterations=3),
     "cem_clipped": dict(population_size=100, iterations=3),
     "cem_bounds": dict(population_size=100, iterations=3),
-    "icem": dict(population_size=100, num_elites=10),
+    "icem": dict(population_size=100, n_elites=10),
     "mppi": dict(population_size=100, temperature=0.1),
     "rs": dict(population_size=500),
 }
@@ -217,7 +217,7 @@ def test_warm_start_is_used():
 
 
 def test_icem_carries_shifted_elites_between_steps():
-    opt = make_optimizer("icem", horizon=5, population_size=40, num_elites=10, iterations=2, keep_elite_fraction=0.3)
+    opt = make_optimizer("icem", horizon=5, population_size=40, n_elites=10, iterations=2, keep_elite_fraction=0.3)
     populations = []
 
     def objective(actions):

@@ -91,7 +91,7 @@ def test_flatten_dict_keeps_the_given_order():
     assert env.observation_space.shape == (5,)
     assert env.key_slices == {"observation": slice(0, 3), "desired_goal": slice(3, 5)}
     obs, _ = env.reset(seed=0)
-    raw = env.env._obs()
+    raw = env.unwrapped._obs()
     np.testing.assert_array_equal(obs[env.key_slices["observation"]], raw["observation"])
     np.testing.assert_array_equal(obs[env.key_slices["desired_goal"]], raw["desired_goal"])
     # Gymnasium's FlattenObservation would sort the keys (achieved_goal, desired_goal, observation)

@@ -418,3 +418,27 @@ def test_env_without_yaml_entry_gets_one_line_naming_the_fix(tmp_path):
     config.write_text("Pendulum-v1:\n  n_timesteps: 100\n  policy: MlpPolicy\n")
     with pytest.raises(SystemExit, match=r"has no entry for 'MountainCarContinuous-v0' \(it has: Pendulum-v1\).*-conf my.yml"):
         zoo.train(["--algo", "mbpo", "--env", "MountainCarContinuous-v0", "-conf", str(config)])
+
+
+def test_default_evaluations_start_after_learning_starts(tmp_path, monkeypatch):
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_mbrl.common.callbacks import EvalAfterLearningStartsCallback
+
+    agent = SAC("MlpPolicy", "Pendulum-v1", learning_starts=100, batch_size=16, policy_kwargs=dict(net_arch=[8]), seed=0)
+    callback = EvalAfterLearningStartsCallback(make_vec_env("Pendulum-v1", n_envs=1), eval_freq=50, n_eval_episodes=1,
+                                               log_path=str(tmp_path))
+    agent.learn(250, callback=callback)
+    with np.load(tmp_path / "evaluations.npz") as data:
+        assert list(data["timesteps"]) == [150, 200, 250]  # 50 and 100 would evaluate the untrained policy
+    # the CLI uses it for its default --eval-freq, and keeps rl-zoo3's own callback for a user's --eval-freq
+    import rl_zoo3.exp_manager
+
+    seen = []
+    monkeypatch.setattr(zoo, "_run_rl_zoo", lambda *args: seen.append(rl_zoo3.exp_manager.EvalCallback))
+    zoo.train(["--algo", "mbpo", "--env", "Pendulum-v1", "-n", "1000"])
+    zoo.train(["--algo", "mbpo", "--env", "Pendulum-v1", "-n", "1000", "--eval-freq", "100"])
+    assert seen == [EvalAfterLearningStartsCallback, EvalCallback]
+    assert rl_zoo3.exp_manager.EvalCallback is EvalCallback

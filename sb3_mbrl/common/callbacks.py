@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_mbrl.common.buffers import ImaginationStats, ModelAugmentedReplayBuffer
@@ -368,3 +368,21 @@ class ImaginationCallback(BaseCallback):
                 pos[going] = nxt[t + j][p]
             out.append((obs, actions, last_next, ret.astype(np.float32), last_done, discount.astype(np.float32)))
         return out
+
+
+class EvalAfterLearningStartsCallback(EvalCallback):
+    """
+    SB3's ``EvalCallback`` that skips the evaluations due while the agent still only acts randomly
+    (``num_timesteps <= model.learning_starts``): those evaluate the untrained initial policy, cost episodes of
+    evaluation and, in a curve, read as a flat start that says nothing about the algorithm. The first evaluation
+    is the first one due after ``learning_starts``; agents without ``learning_starts`` evaluate as usual.
+    ``sb3-mbrl train`` uses it for its default ``--eval-freq``.
+
+    Takes ``EvalCallback``'s arguments unchanged.
+    """
+
+    def _on_step(self) -> bool:
+        learning_starts = getattr(self.model, "learning_starts", 0)
+        if isinstance(learning_starts, int) and self.num_timesteps <= learning_starts:
+            return True
+        return super()._on_step()

@@ -9,11 +9,16 @@ They build on Gymnasium's wrappers and add only what those lack:
   ``FrameStackObservation`` does not. A window of observations and actions is the simplest answer to partial
   observability ("windowing": the last ``n`` observations stand in for the state); a model of the window is then
   Markov when the hidden state is a function of the recent past (velocities from positions).
-- :class:`FlattenDictObservation` concatenates chosen keys of a Dict observation **in the given order** and
-  records where each key lies. Gymnasium's ``FlattenObservation`` flattens every key in sorted order and
-  ``FilterObservation`` also ends up sorted; for gymnasium-robotics goal-conditioned tasks one usually wants
-  ``["observation", "desired_goal"]``, in that order, with ``achieved_goal`` dropped.
-- :class:`MaskVelocityObservation` removes (or zeroes) the velocity entries of classic-control tasks.
+- :class:`FlattenDictObservation` is Gymnasium's ``FilterObservation`` + ``FlattenObservation`` with the keys **in
+  the given order** (Gymnasium's chain sorts them) and a record of where each key lies; for gymnasium-robotics
+  goal-conditioned tasks one usually wants ``["observation", "desired_goal"]``, in that order, with
+  ``achieved_goal`` dropped.
+- :class:`MaskVelocityObservation` removes (or zeroes) the velocity entries of classic-control tasks. RL Zoo's
+  ``MaskVelocityWrapper`` only zeroes them, knows only exact env ids and lives in an optional dependency
+  (``rl_zoo3``), so the core keeps its own: removal (a smaller observation, what a history model wants), indices
+  for any env, and the project's own tasks. RL Zoo's ``HistoryWrapper`` (Box actions only, zero padding, and it
+  overwrites the wrapped env's ``observation_space``) is likewise not a base for :class:`HistoryObservation`,
+  which stacks with Gymnasium's ``FrameStackObservation`` instead.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from typing import Any, SupportsFloat, cast
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.wrappers import FlattenObservation, FrameStackObservation
+from gymnasium.wrappers import FilterObservation, FlattenObservation, FrameStackObservation
 
 from sb3_mbrl.common import tasks
 
@@ -152,12 +157,14 @@ class HistoryObservation(gym.Wrapper):
         return np.asarray(obs, dtype=np.float32), reward, terminated, truncated, info
 
 
-class FlattenDictObservation(gym.ObservationWrapper):
+class FlattenDictObservation(FlattenObservation):
     """
     Concatenate chosen keys of a Dict observation into one flat Box, in the given order (other keys dropped).
 
-    ``key_slices[key]`` is where ``key`` lies in the flat vector, e.g. to write a reward function of a
-    goal-conditioned task. Typical use with gymnasium-robotics::
+    This is Gymnasium's ``FlattenObservation(FilterObservation(env, keys))`` with two additions: the keys keep the
+    **given order** (Gymnasium's chain sorts them, so ``["observation", "desired_goal"]`` would come out goal
+    first), and ``key_slices[key]`` records where each key lies in the flat vector, e.g. to write a reward
+    function of a goal-conditioned task. Typical use with gymnasium-robotics::
 
         env = FlattenDictObservation(gym.make("FetchReach-v4"), keys=("observation", "desired_goal"))
 
@@ -172,7 +179,6 @@ class FlattenDictObservation(gym.ObservationWrapper):
     def __init__(
         self, env: gym.Env, keys: Sequence[str] = ("observation", "desired_goal"), dtype: Any = np.float32
     ) -> None:
-        super().__init__(env)
         space = env.observation_space
         if not isinstance(space, spaces.Dict):
             raise ValueError(f"FlattenDictObservation needs a Dict observation space, got {space}")
@@ -184,7 +190,7 @@ class FlattenDictObservation(gym.ObservationWrapper):
             raise ValueError(f"keys must be distinct, got {keys}")
         self.keys = keys
         self.key_slices: dict[str, slice] = {}
-        lows, highs, start = [], [], 0
+        start = 0
         for key in keys:
             flat = spaces.flatten_space(space[key])
             if not isinstance(flat, spaces.Box):
@@ -192,15 +198,15 @@ class FlattenDictObservation(gym.ObservationWrapper):
             size = int(flat.shape[0])
             self.key_slices[key] = slice(start, start + size)
             start += size
-            lows.append(flat.low)
-            highs.append(flat.high)
-        self.observation_space = spaces.Box(np.concatenate(lows).astype(dtype), np.concatenate(highs).astype(dtype),
-                                            dtype=dtype)
+        filtered = FilterObservation(env, keys)
+        # a Dict built from a sequence of pairs keeps their order, and spaces.flatten follows the space's order
+        filtered.observation_space = spaces.Dict([(key, space[key]) for key in keys])
+        super().__init__(filtered)
+        flat_space = cast(spaces.Box, self.observation_space)
+        self.observation_space = spaces.Box(flat_space.low.astype(dtype), flat_space.high.astype(dtype), dtype=dtype)
 
-    def observation(self, observation: dict[str, Any]) -> np.ndarray:
-        space = cast(spaces.Dict, self.env.observation_space)  # checked in __init__, each key flattens to a Box
-        parts = [cast(np.ndarray, spaces.flatten(space[key], observation[key])) for key in self.keys]
-        return np.concatenate(parts).astype(self.observation_space.dtype)
+    def observation(self, observation: Any) -> np.ndarray:
+        return np.asarray(super().observation(observation), dtype=self.observation_space.dtype)
 
 
 class MaskVelocityObservation(gym.ObservationWrapper):

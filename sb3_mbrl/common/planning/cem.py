@@ -73,14 +73,14 @@ def truncated_normal(
     return th.maximum(th.minimum(mean + std * z, high), low)
 
 
-def _num_elites(population_size: int, elite_fraction: float, num_elites: int | None) -> int:
-    if num_elites is None:
+def _n_elites(population_size: int, elite_fraction: float, n_elites: int | None) -> int:
+    if n_elites is None:
         if not 0.0 < elite_fraction <= 1.0:
             raise ValueError(f"elite_fraction must be in (0, 1], got {elite_fraction}.")
-        num_elites = max(1, int(round(elite_fraction * population_size)))
-    if not 1 <= num_elites <= population_size:
-        raise ValueError(f"num_elites must be in [1, population_size={population_size}], got {num_elites}.")
-    return int(num_elites)
+        n_elites = max(1, int(round(elite_fraction * population_size)))
+    if not 1 <= n_elites <= population_size:
+        raise ValueError(f"n_elites must be in [1, population_size={population_size}], got {n_elites}.")
+    return int(n_elites)
 
 
 class CEMOptimizer(TrajectoryOptimizer):
@@ -90,7 +90,7 @@ class CEMOptimizer(TrajectoryOptimizer):
     Original implementation: https://github.com/kchua/handful-of-trials
 
     Each iteration samples ``population_size`` action sequences from a diagonal Gaussian over the ``(H, A)`` plan,
-    evaluates them in one batch, and refits mean and variance to the ``num_elites`` best, with momentum::
+    evaluates them in one batch, and refits mean and variance to the ``n_elites`` best, with momentum::
 
         mean = alpha * mean + (1 - alpha) * elite_mean
         var = alpha * var + (1 - alpha) * elite_var
@@ -111,8 +111,8 @@ class CEMOptimizer(TrajectoryOptimizer):
     :param horizon: number of planned steps ``H``
     :param population_size: number of action sequences sampled per iteration (PETS: 400 for cart-pole, 500 for
         HalfCheetah)
-    :param elite_fraction: fraction of the population refitted to, used when ``num_elites`` is None (PETS: 0.1)
-    :param num_elites: number of elites; overrides ``elite_fraction`` when given
+    :param elite_fraction: fraction of the population refitted to, used when ``n_elites`` is None (PETS: 0.1)
+    :param n_elites: number of elites; overrides ``elite_fraction`` when given
     :param iterations: number of CEM iterations per call of :meth:`optimize` (PETS: 5)
     :param alpha: momentum of the mean and variance: ``new = alpha * old + (1 - alpha) * elite statistic``
         (PETS and mbrl-lib: 0.1)
@@ -133,7 +133,7 @@ class CEMOptimizer(TrajectoryOptimizer):
         horizon: int = 25,
         population_size: int = 400,
         elite_fraction: float = 0.1,
-        num_elites: int | None = None,
+        n_elites: int | None = None,
         iterations: int = 5,
         alpha: float = 0.1,
         init_std: float = 0.25,
@@ -155,7 +155,7 @@ class CEMOptimizer(TrajectoryOptimizer):
         if sampling not in SAMPLING_METHODS:
             raise ValueError(f"sampling must be one of {SAMPLING_METHODS}, got {sampling!r}.")
         self.population_size = int(population_size)
-        self.num_elites = _num_elites(self.population_size, elite_fraction, num_elites)
+        self.n_elites = _n_elites(self.population_size, elite_fraction, n_elites)
         self.iterations = int(iterations)
         self.alpha = float(alpha)
         self.init_std = float(init_std)
@@ -196,7 +196,7 @@ class CEMOptimizer(TrajectoryOptimizer):
         for iteration in range(1, self.iterations + 1):  # noqa: B007 (the count is reported in last_stats)
             samples = self._sample(mean, var, self.population_size)
             returns = self._evaluate(objective, samples)
-            elite_returns, elite_idx = th.topk(returns, self.num_elites, sorted=True)
+            elite_returns, elite_idx = th.topk(returns, self.n_elites, sorted=True)
             elites = samples[elite_idx]
             improved = elite_returns[0] > best_return
             best_return = th.where(improved, elite_returns[0], best_return)

@@ -9,7 +9,7 @@ import numpy as np
 import torch as th
 
 from sb3_mbrl.common.planning.base import Objective, TrajectoryOptimizer, shift_plan
-from sb3_mbrl.common.planning.cem import _num_elites
+from sb3_mbrl.common.planning.cem import _n_elites
 
 
 def colored_noise(
@@ -88,11 +88,11 @@ class ICEMOptimizer(TrajectoryOptimizer):
     :param action_high: upper action bounds, shape ``(A,)``
     :param horizon: number of planned steps ``H``
     :param population_size: number of fresh samples at the first iteration, ``N``
-    :param elite_fraction: fraction of ``population_size`` taken as elites, used when ``num_elites`` is None
-    :param num_elites: number of elites ``K`` (iCEM's default is 10 for its small budgets); overrides ``elite_fraction``
+    :param elite_fraction: fraction of ``population_size`` taken as elites, used when ``n_elites`` is None
+    :param n_elites: number of elites ``K`` (iCEM's default is 10 for its small budgets); overrides ``elite_fraction``
     :param iterations: number of iterations per call of :meth:`optimize` (iCEM: 3 to 4)
     :param population_decay: factor ``gamma`` by which the population shrinks at each iteration (iCEM: 1.25)
-    :param min_population: lower bound of the number of fresh samples; None for ``2 * num_elites``
+    :param min_population: lower bound of the number of fresh samples; None for ``2 * n_elites``
     :param keep_elite_fraction: fraction ``xi`` of the elites carried to the next iteration and, shifted, to the
         next step (iCEM: 0.3); 0 disables both
     :param shift_elites: carry the shifted elites over to the next call (the "memory" of iCEM)
@@ -114,7 +114,7 @@ class ICEMOptimizer(TrajectoryOptimizer):
         horizon: int = 25,
         population_size: int = 300,
         elite_fraction: float = 0.1,
-        num_elites: int | None = None,
+        n_elites: int | None = None,
         iterations: int = 3,
         population_decay: float = 1.25,
         min_population: int | None = None,
@@ -144,19 +144,19 @@ class ICEMOptimizer(TrajectoryOptimizer):
         if noise_beta < 0.0:
             raise ValueError(f"noise_beta must be >= 0, got {noise_beta}.")
         self.population_size = int(population_size)
-        self.num_elites = _num_elites(self.population_size, elite_fraction, num_elites)
+        self.n_elites = _n_elites(self.population_size, elite_fraction, n_elites)
         self.iterations = int(iterations)
         self.population_decay = float(population_decay)
         if min_population is None:
-            min_population = min(2 * self.num_elites, self.population_size)
-        if not self.num_elites <= min_population <= self.population_size:
+            min_population = min(2 * self.n_elites, self.population_size)
+        if not self.n_elites <= min_population <= self.population_size:
             raise ValueError(
-                f"min_population must be in [num_elites={self.num_elites}, population_size={self.population_size}], "
+                f"min_population must be in [n_elites={self.n_elites}, population_size={self.population_size}], "
                 f"got {min_population}."
             )
         self.min_population = int(min_population)
         self.keep_elite_fraction = float(keep_elite_fraction)
-        self.num_kept = int(round(self.keep_elite_fraction * self.num_elites))
+        self.n_kept = int(round(self.keep_elite_fraction * self.n_elites))
         self.shift_elites = bool(shift_elites)
         self.noise_beta = float(noise_beta)
         self.alpha = float(alpha)
@@ -199,7 +199,7 @@ class ICEMOptimizer(TrajectoryOptimizer):
             samples = self._sample(mean, std, self.population_at(iteration))
             parts = [samples]
             if iteration == 0:
-                if self.shift_elites and self._step_elites is not None and self.num_kept > 0:
+                if self.shift_elites and self._step_elites is not None and self.n_kept > 0:
                     # memory: last step's elites, shifted one step; the new last step comes from fresh samples
                     carried = shift_plan(self._step_elites, 0.0)
                     carried[:, -1] = samples[: carried.shape[0], -1]
@@ -211,16 +211,16 @@ class ICEMOptimizer(TrajectoryOptimizer):
             population = th.cat(parts, dim=0) if len(parts) > 1 else samples
             returns = self._evaluate(objective, population)
             evaluations += population.shape[0]
-            num_elites = min(self.num_elites, population.shape[0])
-            elite_returns, elite_idx = th.topk(returns, num_elites, sorted=True)
+            n_elites = min(self.n_elites, population.shape[0])
+            elite_returns, elite_idx = th.topk(returns, n_elites, sorted=True)
             elites = population[elite_idx]
             improved = elite_returns[0] > best_return
             best_return = th.where(improved, elite_returns[0], best_return)
             best_sequence = th.where(improved, elites[0], best_sequence)
             mean = self.alpha * mean + (1.0 - self.alpha) * elites.mean(dim=0)
             std = self.alpha * std + (1.0 - self.alpha) * elites.std(dim=0, unbiased=False)
-            kept = elites[: self.num_kept] if self.num_kept > 0 else None
-        self._step_elites = elites[: self.num_kept].clone() if self.shift_elites and self.num_kept > 0 else None
+            kept = elites[: self.n_kept] if self.n_kept > 0 else None
+        self._step_elites = elites[: self.n_kept].clone() if self.shift_elites and self.n_kept > 0 else None
         self.last_stats = {
             "best_return": best_return.item(),
             "elite_return_mean": elite_returns.mean().item(),

@@ -115,7 +115,7 @@ class SearchResult:
     :param visit_policy: the visit-count distribution ``N(root, a) / sum_b N(root, b)`` (AlphaZero's policy target)
     :param q_values: ``Q(root, a) = r + gamma * V(child)`` per action index, NaN for actions never tried
     :param root_value: mean backed-up return of the root
-    :param stats: scalar statistics: ``root_value``, ``visit_entropy`` (nats), ``max_depth``, ``num_simulations``,
+    :param stats: scalar statistics: ``root_value``, ``visit_entropy`` (nats), ``max_depth``, ``n_simulations``,
         ``model_steps``, ``time_ms``
     :param root: the root of the search tree
     """
@@ -145,7 +145,7 @@ class MCTS:
     http://ggp.stanford.edu/readings/uct.pdf) or PUCT with a prior (AlphaZero, MuZero:
     https://arxiv.org/abs/1911.08265).
 
-    Each of the ``num_simulations`` simulations runs the four phases of the textbook algorithm:
+    Each of the ``n_simulations`` simulations runs the four phases of the textbook algorithm:
 
     1. **Selection**: from the root, follow the child of highest score until a node not yet in the tree, a terminal
        node or a node at ``max_depth``. ``selection="ucb1"``: ``Q + c_uct * sqrt(ln N(s) / N(s, a))``, where every
@@ -171,7 +171,7 @@ class MCTS:
 
     :param model: the model to search through (:class:`SearchModel`)
     :param action_space: the Discrete action space
-    :param num_simulations: simulations per search (one model step of expansion each, plus the rollout's)
+    :param n_simulations: simulations per search (one model step of expansion each, plus the rollout's)
     :param selection: ``"ucb1"`` (UCT) or ``"puct"`` (AlphaZero/MuZero, with ``prior_fn`` or a uniform prior)
     :param c_uct: exploration constant of UCB1 (``sqrt(2)``: UCB1's for rewards in [0, 1], the scale of normalised Q)
     :param c_puct: exploration constant of PUCT (MuZero's ``c1 = 1.25``)
@@ -194,7 +194,7 @@ class MCTS:
         self,
         model: SearchModel,
         action_space: spaces.Space,
-        num_simulations: int = 50,
+        n_simulations: int = 50,
         selection: str = "ucb1",
         c_uct: float = math.sqrt(2.0),
         c_puct: float = 1.25,
@@ -210,8 +210,8 @@ class MCTS:
         seed: int | np.random.Generator | None = None,
     ) -> None:
         discrete = check_discrete_action_space(action_space)
-        if num_simulations < 1:
-            raise ValueError(f"num_simulations must be >= 1, got {num_simulations}")
+        if n_simulations < 1:
+            raise ValueError(f"n_simulations must be >= 1, got {n_simulations}")
         if selection not in SELECTIONS:
             raise ValueError(f"selection must be one of {SELECTIONS}, got {selection!r}")
         if c_uct < 0 or c_puct < 0:
@@ -232,7 +232,7 @@ class MCTS:
         self.action_space = discrete
         self.n_actions = int(discrete.n)
         self.action_start = int(discrete.start)
-        self.num_simulations = int(num_simulations)
+        self.n_simulations = int(n_simulations)
         self.selection = selection
         self.c_uct = float(c_uct)
         self.c_puct = float(c_puct)
@@ -271,7 +271,7 @@ class MCTS:
             self.add_exploration_noise(root)
         min_max = MinMaxStats()
         max_depth = 0
-        for _ in range(self.num_simulations):
+        for _ in range(self.n_simulations):
             # 1. Selection (ending with 2. Expansion of one untried action, if the path reaches one)
             path = self._select(root, min_max)
             leaf = path[-1]
@@ -293,7 +293,7 @@ class MCTS:
             "root_value": root.value,
             "visit_entropy": float(-(nonzero * np.log(nonzero)).sum()),
             "max_depth": float(max_depth),
-            "num_simulations": float(self.num_simulations),
+            "n_simulations": float(self.n_simulations),
             "model_steps": float(self._model_steps),
             "time_ms": 1000.0 * (time.perf_counter() - start),
         }
@@ -419,6 +419,6 @@ class MCTS:
 
     def __repr__(self) -> str:
         return (
-            f"MCTS(selection={self.selection!r}, num_simulations={self.num_simulations}, n_actions={self.n_actions}, "
+            f"MCTS(selection={self.selection!r}, n_simulations={self.n_simulations}, n_actions={self.n_actions}, "
             f"gamma={self.gamma}, rollout_depth={self.rollout_depth})"
         )
