@@ -119,6 +119,25 @@ def test_flatten_dict_on_a_gymnasium_robotics_task():
     np.testing.assert_allclose(obs[env.key_slices["desired_goal"]], raw.goal, rtol=1e-6)
 
 
+def test_fetch_reach_builds_and_steps():
+    # the `robotics` extra pins a mujoco that gymnasium-robotics' Fetch tasks build with (mujoco 4 fails an
+    # assertion inside gymnasium-robotics 1.4.2): `pip install "sb3-mbrl[robotics]"`
+    gymnasium_robotics = pytest.importorskip("gymnasium_robotics")
+    gym.register_envs(gymnasium_robotics)
+    env = gym.make("FetchReach-v4")
+    obs, _ = env.reset(seed=0)
+    assert {key: value.shape for key, value in obs.items()} == {
+        "observation": (10,), "achieved_goal": (3,), "desired_goal": (3,)}
+    for _ in range(5):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs) and not terminated
+        assert reward == env.unwrapped.compute_reward(obs["achieved_goal"], obs["desired_goal"], info)
+    flat = FlattenDictObservation(env, keys=("observation", "desired_goal"))
+    flat_obs, _ = flat.reset(seed=1)
+    assert flat_obs.shape == (13,) and flat.key_slices["desired_goal"] == slice(10, 13)
+    np.testing.assert_allclose(flat_obs[flat.key_slices["desired_goal"]], flat.unwrapped.goal, rtol=1e-6)
+
+
 def test_mask_velocity():
     env = MaskVelocityObservation(gym.make("Pendulum-v1"))
     check_env(env, warn=False)

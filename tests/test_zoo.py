@@ -358,11 +358,7 @@ def test_optuna_with_journal_storage(tmp_path):
 @pytest.mark.parametrize("env_id", ["PointMaze_UMazeDense-v3", "FetchReachDense-v4"])
 def test_robotics_entry_runs_from_yaml(env_id, tmp_path):
     gymnasium_robotics = pytest.importorskip("gymnasium_robotics")
-    assert gymnasium_robotics is not None
-    try:
-        gym.make(env_id).close()
-    except Exception as err:  # noqa: BLE001  (Fetch fails to build with some mujoco versions)
-        pytest.skip(f"{env_id} cannot be built here: {type(err).__name__} {err}")
+    assert gymnasium_robotics is not None  # Fetch builds with the mujoco the `robotics` extra pins
     run_cli("train", "--env", env_id, "-n", "300", "--eval-freq", "150", "--eval-episodes", "1", "--no-progress",
             "-f", str(tmp_path / "logs"), "--hyperparams", *TINY_MBPO, cwd=tmp_path)
     run_dir = tmp_path / "logs" / "mbpo" / f"{env_id}_1"
