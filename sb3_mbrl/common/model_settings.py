@@ -90,6 +90,14 @@ def resolve_model_kwargs(
     n_elites = merged.get("n_elites", MODEL_SIGNATURE_DEFAULTS["n_elites"])
     if not 1 <= n_elites <= n_members:
         raise ValueError(f"{owner}: model_kwargs n_elites must be in [1, n_members={n_members}], got {n_elites}")
+    n_components = merged.get("n_components", MODEL_SIGNATURE_DEFAULTS["n_components"])
+    probabilistic = merged.get("probabilistic", MODEL_SIGNATURE_DEFAULTS["probabilistic"])
+    if isinstance(n_components, int) and n_components > 1 and not probabilistic:
+        source = "" if "probabilistic" in (model_kwargs or {}) else f" ({owner}'s default model is deterministic)"
+        raise ValueError(
+            f"{owner}: model_kwargs n_components={n_components} (a Gaussian mixture head) needs probabilistic=True"
+            f"{source}: pass model_kwargs=dict(probabilistic=True, n_components={n_components}, ...)"
+        )
     return merged
 
 

@@ -1,13 +1,14 @@
 """
 Probabilistic ensemble dynamics model (PETS, MBPO) over SB3 observation and action spaces.
 
-The model predicts the state difference ``next_obs - obs`` and, optionally, the reward (a Gaussian head or a
-deterministic MSE head) and a termination logit (a classifier). Inputs and targets are normalised with
+The model predicts the state difference ``next_obs - obs`` and, optionally, the reward (a Gaussian head, a mixture
+of Gaussians or a deterministic MSE head) and a termination logit (a classifier). Inputs and targets are normalised with
 statistics fitted from data and stored as buffers.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, cast
 
@@ -28,6 +29,8 @@ from sb3_mbrl.common.utils import check_model_based_spaces, fused_adam_supported
 # how EnsembleDynamicsModel.sample() picks the ensemble member of each row (the one list of them: the trajectory
 # evaluation of the planners and PETS's policy check their propagation against it too)
 PROPAGATIONS = ("random", "fixed", "mean")
+
+_LOG_2PI = math.log(2.0 * math.pi)
 
 
 class ModelPredictionError(FloatingPointError):
@@ -73,6 +76,20 @@ class EnsembleDynamicsModel(nn.Module):
     :param hidden_sizes: hidden layer sizes of each member
     :param activation: activation name (SiLU by default, as PETS and MBPO)
     :param probabilistic: Gaussian head (mean and log-variance, trained by NLL) if True, else deterministic (MSE)
+    :param n_components: number ``K`` of Gaussian components of each member's head. 1 (default) is the single
+        Gaussian (or, with ``probabilistic=False``, the MSE head). ``K > 1`` needs ``probabilistic=True`` and makes
+        each member a mixture density network (Bishop 1994, "Mixture Density Networks",
+        https://publications.aston.ac.uk/id/eprint/373/): per input, ``K`` means, ``K`` log-variances (each under
+        the same learned soft bounds as the single Gaussian) and ``K`` mixture logits, trained by the mixture's
+        negative log-likelihood. The mixture weights are one categorical per input, shared by all target dimensions
+        (state difference and reward): a component is one joint outcome of the transition, such as "the contact
+        happened" or "the switch flipped", so the dimensions of a sample stay consistent with each other. Use it
+        for multimodal transitions (contacts, stochastic switches), where one Gaussian (and the MSE head) predicts
+        the conditional mean, a state between the outcomes that never occurs. :meth:`sample` draws a component,
+        then the Gaussian; with ``deterministic=True`` it returns the mean of the most likely component, not the
+        mixture's mean. :meth:`forward` (and the ensemble disagreement) see the mixture's mean and total variance.
+        The fit's early stopping and elite selection watch the holdout NLL instead of the holdout MSE
+        (:func:`~sb3_mbrl.common.models.trainer.fit_dynamics_model`)
     :param learn_reward: also predict the reward
     :param learn_termination: also learn a termination classifier (used when no ``termination_fn`` is given): a
         separate ensemble of small MLPs on ``(obs, action, next_obs)``, fed the predicted next observation when
@@ -127,6 +144,7 @@ class EnsembleDynamicsModel(nn.Module):
         device: th.device | str = "auto",
         autocast_dtype: th.dtype | None = None,
         obs_preprocess: Callable[[th.Tensor], th.Tensor] | None = None,
+        n_components: int = 1,
     ) -> None:
         # the constructor's arguments, so that a saved agent can rebuild the model before loading its state dict
         # (DynamicsModelSaveMixin); taken first, before any other local exists
@@ -141,6 +159,16 @@ class EnsembleDynamicsModel(nn.Module):
             raise ValueError(f"n_elites must be in [1, n_members={n_members}], got {n_elites}")
         if not learn_reward and reward_fn is None:
             raise ValueError("The model needs either learn_reward=True or a reward_fn")
+        if isinstance(n_components, bool) or not isinstance(n_components, (int, np.integer)) or n_components < 1:
+            raise ValueError(
+                f"n_components must be an integer >= 1 (1: a single Gaussian per member), got {n_components!r}"
+            )
+        if n_components > 1 and not probabilistic:
+            raise ValueError(
+                f"n_components={n_components} (a Gaussian mixture head) needs probabilistic=True: pass "
+                "probabilistic=True, or n_components=1 for the deterministic (MSE) head"
+            )
+        self.n_components = int(n_components)
         self.observation_space = observation_space
         self.action_space = action_space
         # checked above: Box observations, Box or Discrete actions
@@ -180,7 +208,11 @@ class EnsembleDynamicsModel(nn.Module):
             self.input_obs_dim = int(probe.shape[1])
         self.in_dim = self.input_obs_dim + self.act_dim
         self.target_dim = self.obs_dim + int(learn_reward)
-        out_dim = self.target_dim * (2 if probabilistic else 1)
+        if self.n_components > 1:
+            # K means, then K log-variances (each K x target_dim, component-major), then K mixture logits
+            out_dim = 2 * self.n_components * self.target_dim + self.n_components
+        else:
+            out_dim = self.target_dim * (2 if probabilistic else 1)
         self.net = EnsembleMLP(n_members, self.in_dim, out_dim, hidden_sizes, activation, weight_decays)
         if learn_termination:
             self.term_net = EnsembleMLP(
@@ -296,29 +328,96 @@ class EnsembleDynamicsModel(nn.Module):
             next_norm = next_norm.unsqueeze(0).expand(x_norm.shape[0], -1, -1)
         return self.term_net(th.cat([x_norm, next_norm], dim=-1), members)[..., 0]
 
+    def _net_out(self, x_norm: th.Tensor, members: th.Tensor | None) -> th.Tensor:
+        if self.autocast_dtype is not None:
+            with th.autocast(self.device.type, dtype=self.autocast_dtype):
+                out = self.net(x_norm, members)
+            return out.float()
+        return self.net(x_norm, members)
+
+    def _bound_logvar(self, logvar: th.Tensor) -> th.Tensor:
+        # Soft bounds on the log-variance (PETS, appendix A.1), shared by all components of a mixture.
+        logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
+        return self.min_logvar + F.softplus(logvar - self.min_logvar)
+
     def forward(self, x_norm: th.Tensor, members: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
         """
         Raw network outputs in normalised target space.
+
+        With a mixture head (``n_components > 1``) these are the mixture's moments: its mean and the log of its total
+        variance (law of total variance, ``sum_k w_k (var_k + (mu_k - mu)^2)``), so that whatever reads a mean or a
+        variance from the model (holdout MSE, ensemble disagreement, ``propagation="mean"``) keeps working;
+        :meth:`mixture_params` gives the components.
 
         :param x_norm: normalised inputs ``(n, batch, in_dim)`` or ``(batch, in_dim)``
         :param members: members to evaluate (default: all)
         :return: mean ``(n, batch, target_dim)`` and log-variance (None if deterministic)
         """
-        if self.autocast_dtype is not None:
-            with th.autocast(self.device.type, dtype=self.autocast_dtype):
-                out = self.net(x_norm, members)
-            out = out.float()
-        else:
-            out = self.net(x_norm, members)
+        if self.n_components > 1:
+            return self._mixture_moments(*self.mixture_params(x_norm, members))
+        out = self._net_out(x_norm, members)
         t = self.target_dim
         mean = out[..., :t]
         logvar = None
         if self.probabilistic:
-            logvar = out[..., t : 2 * t]
-            # Soft bounds on the log-variance (PETS, appendix A.1).
-            logvar = self.max_logvar - F.softplus(self.max_logvar - logvar)
-            logvar = self.min_logvar + F.softplus(logvar - self.min_logvar)
+            logvar = self._bound_logvar(out[..., t : 2 * t])
         return mean, logvar
+
+    def mixture_params(
+        self, x_norm: th.Tensor, members: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """
+        The Gaussian components of each member's predictive distribution, in normalised target space (for the single
+        Gaussian head, one component of weight 1).
+
+        :param x_norm: normalised inputs ``(n, batch, in_dim)`` or ``(batch, in_dim)``
+        :param members: members to evaluate (default: all)
+        :return: means ``(n, batch, K, target_dim)``, bounded log-variances ``(n, batch, K, target_dim)`` and log
+            mixture weights ``(n, batch, K)`` (one categorical per input, shared by the target dimensions)
+        """
+        if not self.probabilistic:
+            raise ValueError("mixture_params needs a probabilistic head (probabilistic=True)")
+        if self.n_components == 1:
+            mean, logvar = self(x_norm, members)
+            assert logvar is not None
+            return mean.unsqueeze(-2), logvar.unsqueeze(-2), th.zeros_like(mean[..., :1])
+        out = self._net_out(x_norm, members).float()
+        k, t = self.n_components, self.target_dim
+        means = out[..., : k * t].unflatten(-1, (k, t))
+        logvars = self._bound_logvar(out[..., k * t : 2 * k * t].unflatten(-1, (k, t)))
+        log_weights = F.log_softmax(out[..., 2 * k * t :], dim=-1)
+        return means, logvars, log_weights
+
+    @staticmethod
+    def _mixture_moments(
+        means: th.Tensor, logvars: th.Tensor, log_weights: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """Mean and log total variance of a mixture (``(..., K, t)`` components, ``(..., K)`` log weights)."""
+        weights = log_weights.exp().unsqueeze(-1)
+        mean = (weights * means).sum(dim=-2)
+        # within-component plus between-component variance: a sum of non-negative terms (no cancellation)
+        var = (weights * (logvars.exp() + (means - mean.unsqueeze(-2)) ** 2)).sum(dim=-2)
+        return mean, var.log()
+
+    def _mixture_nll(
+        self, means: th.Tensor, logvars: th.Tensor, log_weights: th.Tensor, y_norm: th.Tensor
+    ) -> th.Tensor:
+        """Negative log-likelihood of ``y_norm`` ``(..., t)`` under the mixture, in nats per target dimension."""
+        sq = (means - y_norm.unsqueeze(-2)) ** 2 * th.exp(-logvars)
+        log_components = -0.5 * (sq + logvars + _LOG_2PI).sum(dim=-1)  # (..., K): log N(y; mu_k, var_k)
+        return -th.logsumexp(log_weights + log_components, dim=-1) / self.target_dim
+
+    def nll(self, x_norm: th.Tensor, y_norm: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
+        """
+        Negative log-likelihood of the targets under each member's predictive distribution (Gaussian or mixture), in
+        nats per target dimension (the joint NLL of a row divided by ``target_dim``), in normalised target units.
+
+        :param x_norm: normalised inputs ``(n, batch, in_dim)`` or ``(batch, in_dim)``
+        :param y_norm: normalised targets ``(batch, target_dim)`` or ``(n, batch, target_dim)``
+        :param members: members to evaluate (default: all)
+        :return: ``(n, batch)``
+        """
+        return self._mixture_nll(*self.mixture_params(x_norm, members), y_norm)
 
     def termination_bce(self, x_norm: th.Tensor, y_norm: th.Tensor, terminated: th.Tensor) -> th.Tensor:
         """Per-member binary cross-entropy of the termination classifier, fed the true next observation."""
@@ -345,12 +444,18 @@ class EnsembleDynamicsModel(nn.Module):
         :return: the total loss (summed over members, bound regulariser included; the layers' weight decay is not
             in it: ``self.optimizer`` applies it) and the per-member data loss ``(n_members,)``
         """
-        mean, logvar = self(x_norm)
-        if self.probabilistic:
-            inv_var = th.exp(-logvar)
-            per_member = (((mean - y_norm) ** 2) * inv_var + logvar).mean(dim=(1, 2))
+        if self.n_components > 1:
+            # the mixture's NLL per target dimension (logsumexp over the components), in the units of the single
+            # Gaussian's loss below: 2 * NLL - log(2 pi) is that loss for K = 1, so logvar_bound_coef weighs the same
+            nll = self._mixture_nll(*self.mixture_params(x_norm), y_norm)
+            per_member = (2.0 * nll - _LOG_2PI).mean(dim=1)
         else:
-            per_member = ((mean - y_norm) ** 2).mean(dim=(1, 2))
+            mean, logvar = self(x_norm)
+            if logvar is not None:  # the Gaussian head
+                inv_var = th.exp(-logvar)
+                per_member = (((mean - y_norm) ** 2) * inv_var + logvar).mean(dim=(1, 2))
+            else:
+                per_member = ((mean - y_norm) ** 2).mean(dim=(1, 2))
         if self.learn_termination:
             if terminated is None:
                 raise ValueError("learn_termination=True needs termination labels")
@@ -371,6 +476,18 @@ class EnsembleDynamicsModel(nn.Module):
     ) -> tuple[th.Tensor, th.Tensor | None]:
         """Run each row through one elite: row ``r`` (after a random permutation for ``random``) uses elite
         ``r % n_elites``. Rows are grouped so that each elite sees one contiguous block (one batched matmul)."""
+        mean, logvar = self._assign_rows(x_norm, propagation, generator, self.forward)
+        assert mean is not None
+        return mean, logvar
+
+    def _assign_rows(
+        self,
+        x_norm: th.Tensor,
+        propagation: str,
+        generator: th.Generator | None,
+        head: Callable[[th.Tensor, th.Tensor], tuple[th.Tensor | None, ...]],
+    ) -> tuple[th.Tensor | None, ...]:
+        """:meth:`_assign_and_forward` for any head ``(grouped inputs, members) -> tensors (n, batch, ...)``."""
         batch = x_norm.shape[0]
         n = self.n_elites
         perm = None
@@ -381,7 +498,7 @@ class EnsembleDynamicsModel(nn.Module):
         if rows != batch:
             x_norm = th.cat([x_norm, x_norm[-1:].expand(rows - batch, -1)], dim=0)
         grouped = x_norm.view(rows // n, n, -1).transpose(0, 1)  # (n_elites, rows / n, in)
-        outputs = self(grouped, self.elite_idx)
+        outputs = head(grouped, self.elite_idx)
 
         def ungroup(t: th.Tensor) -> th.Tensor:
             t = t.transpose(0, 1).reshape(rows, *t.shape[2:])[:batch]
@@ -389,8 +506,48 @@ class EnsembleDynamicsModel(nn.Module):
                 t = th.empty_like(t).index_copy_(0, perm, t)
             return t
 
-        mean, logvar = outputs
-        return ungroup(mean), (ungroup(logvar) if logvar is not None else None)
+        return tuple(ungroup(t) if t is not None else None for t in outputs)
+
+    def _mixture_rows(
+        self,
+        x_norm: th.Tensor,
+        propagation: str,
+        deterministic: bool,
+        generator: th.Generator | None,
+        return_disagreement: bool,
+    ) -> tuple[th.Tensor, th.Tensor | None, th.Tensor | None]:
+        """
+        :meth:`_sample`'s choice of member and component per row for a mixture head: the mean and log-variance of
+        the chosen component (log-variance None where no noise is to be added) and the disagreement.
+        """
+        disagreement = None
+        if propagation == "mean" or return_disagreement:
+            means, logvars, log_w = self.mixture_params(x_norm, self.elite_idx)  # (n_elites, batch, K, ...)
+            mix_mean = self._mixture_moments(means, logvars, log_w)[0]
+            if return_disagreement:
+                disagreement = mix_mean.std(dim=0, unbiased=False).mean(dim=-1)
+            if propagation == "mean":
+                return mix_mean.mean(dim=0), None, disagreement  # the expectation: the elites' mixture means
+            members = th.arange(x_norm.shape[0], device=self.device) % self.n_elites
+            if propagation == "random":
+                members = members[self._randperm(x_norm.shape[0], generator)]
+            rows = th.arange(x_norm.shape[0], device=self.device)
+            means, logvars, log_w = means[members, rows], logvars[members, rows], log_w[members, rows]
+        else:
+            means, logvars, log_w = cast(
+                tuple[th.Tensor, th.Tensor, th.Tensor],
+                self._assign_rows(x_norm, propagation, generator, self.mixture_params),
+            )
+        if deterministic:
+            # the most likely component's mean: the mixture's mean is the conditional mean the head exists to avoid
+            component = log_w.argmax(dim=-1)
+        else:
+            gen_device = generator.device if generator is not None else self.device
+            u = th.rand((x_norm.shape[0], 1), generator=generator, device=gen_device).to(self.device)
+            component = (log_w.exp().cumsum(dim=-1) < u).sum(dim=-1).clamp_max(self.n_components - 1)
+        index = component[:, None, None].expand(-1, 1, self.target_dim)
+        mean = means.gather(1, index)[:, 0]
+        return mean, (None if deterministic else logvars.gather(1, index)[:, 0]), disagreement
 
     @th.no_grad()
     def sample(
@@ -409,12 +566,17 @@ class EnsembleDynamicsModel(nn.Module):
         :param action: ``(batch, act_dim)`` (Box), indices ``(batch,)`` or one-hot (Discrete)
         :param propagation: ``"random"``: a random elite per row at each call (TS1, MBPO); ``"fixed"``: row ``r``
             always uses elite ``r % n_elites`` (TS-infinity, PETS, when the row order is kept for the rollout);
-            ``"mean"``: the mean of the elites' predicted means (expectation, no sampling noise)
-        :param deterministic: use the predicted mean instead of sampling from the Gaussian head
+            ``"mean"``: the mean of the elites' predicted means (expectation, no sampling noise; with a mixture head
+            the elites' mixture means, the conditional mean of a multimodal transition: use ``"fixed"`` or
+            ``"random"`` to keep its modes)
+        :param deterministic: use the predicted mean instead of sampling from the Gaussian head. With a mixture head
+            (``n_components > 1``) the row's component is drawn from the mixture weights, then its Gaussian; with
+            ``deterministic=True`` the row gets the mean of its most likely component (a mode of the prediction), not
+            the mixture's mean
         :param generator: torch generator for reproducible sampling (default: torch's global RNG)
-        :param return_disagreement: also return, per row, the std across elites of their predicted means
-            (normalised target units, averaged over dimensions): an epistemic-uncertainty signal. Costs a
-            forward pass of every elite on every row.
+        :param return_disagreement: also return, per row, the std across elites of their predicted means (mixture
+            means with a mixture head; normalised target units, averaged over dimensions): an epistemic-uncertainty
+            signal. Costs a forward pass of every elite on every row.
         :return: :class:`ModelSample`
         """
         if propagation not in PROPAGATIONS:
@@ -449,7 +611,12 @@ class EnsembleDynamicsModel(nn.Module):
     ) -> ModelSample:
         x_norm = self.input_normalizer.normalize(self._cat_inputs(obs_t, act_t))
         disagreement = None
-        if propagation == "mean" or return_disagreement:
+        logvar: th.Tensor | None
+        if self.n_components > 1:
+            mean, logvar, disagreement = self._mixture_rows(
+                x_norm, propagation, deterministic, generator, return_disagreement
+            )
+        elif propagation == "mean" or return_disagreement:
             mean_all, logvar_all = self(x_norm, self.elite_idx)  # (n_elites, batch, ...)
             if return_disagreement:
                 disagreement = mean_all.std(dim=0, unbiased=False).mean(dim=-1)
@@ -543,8 +710,16 @@ class EnsembleDynamicsModel(nn.Module):
         """
         One-step prediction quality of the elites' mean on held-out transitions.
 
-        :return: ``mse`` (normalised target units), ``r2_delta`` (R^2 of the state difference, averaged over
-            dimensions), ``r2_reward`` (if the reward is learned)
+        :return: ``mse`` (of the elites' mean prediction, the expectation of ``propagation="mean"``; normalised
+            target units), ``r2_delta`` (R^2 of that prediction's state difference, averaged over dimensions),
+            ``r2_reward`` (if the reward is learned); with a probabilistic head ``nll``: the negative log-likelihood
+            of the true targets under the elites' predictive distribution (the equal-weight mixture of the elites'
+            Gaussians or Gaussian mixtures, which :meth:`sample` draws from with ``propagation="random"``), in nats
+            per target dimension (a row's joint NLL divided by ``target_dim``), in the units of the targets
+            (``next_obs - obs`` and reward), averaged over rows; with a mixture head also ``mse_mode``: the mean
+            over elites of the MSE of each elite's most likely component mean, the prediction of
+            ``deterministic=True`` with ``propagation="fixed"`` or ``"random"`` (normalised target units; on a
+            multimodal transition it is larger than ``mse``, which the conditional mean minimises)
         """
         x = self.input_normalizer.normalize(self.make_inputs(obs, action))
         y = self.make_targets(obs, next_obs, reward if self.learn_reward else None)
@@ -557,4 +732,15 @@ class EnsembleDynamicsModel(nn.Module):
         out = {"mse": mse, "r2_delta": r2[: self.obs_dim].mean().item()}
         if self.learn_reward:
             out["r2_reward"] = r2[self.obs_dim].item()
+        if self.probabilistic:
+            y_norm = self.target_normalizer.normalize(y)
+            means, logvars, log_w = self.mixture_params(x, self.elite_idx)
+            log_p = -self.target_dim * self._mixture_nll(means, logvars, log_w, y_norm)  # (n_elites, batch)
+            log_p_ensemble = th.logsumexp(log_p, dim=0) - math.log(self.n_elites)
+            # normalised -> target units: the density divides by prod(std), the NLL per dimension adds mean(log std)
+            out["nll"] = (-log_p_ensemble.mean() / self.target_dim + self.target_normalizer.std.log().mean()).item()
+            if self.n_components > 1:
+                index = log_w.argmax(dim=-1)[..., None, None].expand(*log_w.shape[:2], 1, self.target_dim)
+                modes = means.gather(2, index)[:, :, 0]  # (n_elites, batch, target_dim)
+                out["mse_mode"] = ((modes - y_norm) ** 2).mean().item()
         return out

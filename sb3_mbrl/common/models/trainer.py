@@ -60,6 +60,11 @@ def fit_dynamics_model(
     improved by ``improvement_threshold`` (relative) for ``patience`` epochs, or at ``max_epochs`` /
     ``max_steps`` / ``max_time_s``. Elites are the ``n_elites`` members with the lowest holdout MSE (MBPO).
 
+    With a mixture head (``n_components > 1``) the holdout MSE (of the mixture's mean, the conditional mean) cannot
+    tell a member that found the modes of a multimodal transition from one that did not, so early stopping and elite
+    selection watch each member's holdout NLL (nats per target dimension, normalised units) instead; an NLL can be
+    negative, so progress there is an improvement by ``improvement_threshold * max(|best|, 1)``.
+
     :param model: the model to fit (its ``optimizer`` is used)
     :param obs: ``(n, obs_dim)`` observations
     :param actions: ``(n, act_dim)`` Box actions or ``(n,)`` Discrete indices
@@ -76,14 +81,17 @@ def fit_dynamics_model(
         end a fit after a few dozen steps with a badly fitted model (MBPO on Pendulum, 1,500 transitions: 6 epochs,
         30 steps, holdout MSE 0.17 against 0.016 after 539 steps; benchmarks/README.md)
     :param patience: epochs without improvement before stopping
-    :param improvement_threshold: relative holdout improvement that counts as progress
+    :param improvement_threshold: relative holdout improvement that counts as progress (for a mixture head, relative
+        to ``max(|best NLL|, 1)``)
     :param max_time_s: wall-time cap in seconds
     :param bootstrap: resample the training split with replacement for each member (else each member sees a
         different shuffle of the same data)
     :param refit_normalizers: refit input and target normalisation on the training split
     :param logger: SB3 logger; records ``model/train_loss``, ``model/holdout_loss``, ``model/holdout_mse`` (normalised
-        target units, plus the termination cross-entropy with ``learn_termination``),
-        ``model/epochs``, ``model/train_steps``, ``model/fit_time``, ``model/n_transitions``
+        target units, plus the termination cross-entropy with ``learn_termination``; of the mixture's mean with a
+        mixture head), ``model/holdout_nll`` (probabilistic heads: the elites' mean holdout NLL, nats per target
+        dimension in normalised target units), ``model/epochs``, ``model/train_steps``, ``model/fit_time``,
+        ``model/n_transitions``
     :param generator: torch generator (CPU) for reproducible splits, resampling and shuffles
     :return: the same metrics as a dict
     """
@@ -131,25 +139,59 @@ def fit_dynamics_model(
     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     ensemble_keys = [k for k, v in model.net.state_dict().items() if v.shape[:1] == (n_members,)]
 
-    def holdout_scores() -> tuple[th.Tensor, th.Tensor]:
-        """Per-member holdout MSE and loss (normalised units)."""
+    mixture = model.n_components > 1
+
+    def holdout_data() -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         if n_holdout == 0:
             xs, ys, ts = x_train[:max_holdout], y_train[:max_holdout], t_train
             ts = ts[:max_holdout] if ts is not None else None
         else:
             xs, ys, ts = x_hold, y_hold, t_hold
+        return xs, ys, ts
+
+    def holdout_scores() -> tuple[th.Tensor, th.Tensor]:
+        """Per-member holdout score watched by early stopping and elite selection (MSE, or NLL for a mixture head)
+        and loss (normalised units)."""
+        xs, ys, ts = holdout_data()
         with th.no_grad():
-            mean, _ = model(xs)
-            mse = ((mean - ys) ** 2).mean(dim=(1, 2))
+            if mixture:
+                score = model.nll(xs, ys).mean(dim=1)
+            else:
+                mean, _ = model(xs)
+                score = ((mean - ys) ** 2).mean(dim=(1, 2))
             e = xs.unsqueeze(0).expand(n_members, -1, -1)
             ts_e = ts.unsqueeze(0).expand(n_members, -1) if ts is not None else None
             _, per_member = model.loss(e, ys.unsqueeze(0).expand(n_members, -1, -1), ts_e)
             if ts_e is not None:  # ts is not None
                 # early stopping and elite selection also watch the termination classifier
-                mse = mse + model.termination_bce(e, ys.unsqueeze(0).expand(n_members, -1, -1), ts_e)
-        return mse, per_member
+                score = score + model.termination_bce(e, ys.unsqueeze(0).expand(n_members, -1, -1), ts_e)
+        return score, per_member
 
-    best_mse, _ = holdout_scores()
+    def holdout_nll() -> th.Tensor:
+        """Per-member holdout NLL (nats per target dimension, normalised units) of a probabilistic head."""
+        xs, ys, _ = holdout_data()
+        with th.no_grad():
+            return model.nll(xs, ys).mean(dim=1)
+
+    def holdout_mse_of_mean() -> th.Tensor:
+        """Per-member holdout MSE of the mixture's mean (plus the termination cross-entropy, as the other heads'
+        score), for the metrics of a mixture head."""
+        xs, ys, ts = holdout_data()
+        with th.no_grad():
+            mean, _ = model(xs)
+            mse = ((mean - ys) ** 2).mean(dim=(1, 2))
+            if ts is not None:
+                e = xs.unsqueeze(0).expand(n_members, -1, -1)
+                mse = mse + model.termination_bce(e, ys.unsqueeze(0).expand(n_members, -1, -1),
+                                                  ts.unsqueeze(0).expand(n_members, -1))
+        return mse
+
+    def improvement(best: th.Tensor, score: th.Tensor) -> th.Tensor:
+        if mixture:  # NLL: can be negative or near zero
+            return (best - score) / best.abs().clamp_min(1.0)
+        return (best - score) / best.clamp_min(1e-12)
+
+    best_score, _ = holdout_scores()
     epochs, steps, since_improved = 0, 0, 0
     train_loss = float("nan")
     stop = False
@@ -180,10 +222,10 @@ def fit_dynamics_model(
                 break
         epochs += 1
         train_loss = th.stack(epoch_losses).mean().item() / n_members
-        mse, _ = holdout_scores()
-        improved = (best_mse - mse) / best_mse.clamp_min(1e-12) > improvement_threshold
+        score, _ = holdout_scores()
+        improved = improvement(best_score, score) > improvement_threshold
         if improved.any():
-            best_mse = th.where(improved, mse, best_mse)
+            best_score = th.where(improved, score, best_score)
             current = model.net.state_dict()
             for key in ensemble_keys:
                 full = "net." + key
@@ -204,9 +246,11 @@ def fit_dynamics_model(
     for key in ensemble_keys:
         current["net." + key] = best_state["net." + key]
     model.load_state_dict(current)
-    final_mse, final_loss = holdout_scores()
-    elites = th.argsort(final_mse)[: model.n_elites]
+    final_score, final_loss = holdout_scores()
+    elites = th.argsort(final_score)[: model.n_elites]
     model.elite_idx.copy_(elites.sort().values)
+    final_mse = holdout_mse_of_mean() if mixture else final_score
+    final_nll = holdout_nll() if model.probabilistic else None
 
     metrics = {
         "train_loss": train_loss,
@@ -217,6 +261,8 @@ def fit_dynamics_model(
         "fit_time": time.perf_counter() - start,
         "n_transitions": float(n),
     }
+    if final_nll is not None:
+        metrics["holdout_nll"] = final_nll[model.elite_idx].mean().item()
     if logger is not None:
         for key, value in metrics.items():
             logger.record(f"model/{key}", value)
