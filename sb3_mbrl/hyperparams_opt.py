@@ -237,6 +237,14 @@ def _kappa(trial: Any, raw: dict[str, Any]) -> float | None:
     return trial.suggest_categorical("kappa", [0.0, 1e-4, 1e-3, 1e-2])
 
 
+def _planning_mode(trial: Any, raw: dict[str, Any]) -> str | None:
+    # prioritized sweeping makes all its updates in the sweep, so it needs planning steps; without planning (Q-learning)
+    # the mode is moot
+    if raw.get("n_planning_steps", 1) == 0:
+        return None
+    return trial.suggest_categorical("planning_mode", ["uniform", "prioritized"])
+
+
 def _theta(trial: Any, raw: dict[str, Any]) -> float | None:
     if raw.get("planning_mode") != "prioritized":
         return None
@@ -249,7 +257,7 @@ DYNA_Q_SPACE: SearchSpace = (
     ("one_minus_gamma", ("gamma",), _float("one_minus_gamma", 1e-3, 0.1, log=True)),
     ("epsilon", ("exploration_initial_eps", "exploration_final_eps"), _float("epsilon", 0.01, 0.3, log=True)),
     ("n_planning_steps", ("n_planning_steps",), _categorical("n_planning_steps", [0, 5, 10, 50, 100])),
-    ("planning_mode", ("planning_mode",), _categorical("planning_mode", ["uniform", "prioritized"])),
+    ("planning_mode", ("planning_mode",), _planning_mode),
     ("kappa", ("kappa",), _kappa),
     ("theta", ("theta",), _theta),
     ("model_type", ("model_type",), _categorical("model_type", ["deterministic", "stochastic"])),

@@ -23,6 +23,12 @@ the last occurrence):
 - ``--eval-freq n_timesteps // 20`` (20 evaluations per run) instead of rl-zoo3's fixed 25000, which would
   never evaluate the short runs of model-based RL.
 
+sb3-mbrl's own ``train`` options (taken out before rl-zoo3 reads the command line):
+
+- ``--seeds 0 1 2 3`` (with ``--n-jobs N``): one training process per seed, ``N`` at a time (:func:`train_seeds`);
+- ``--storage-heartbeat SECONDS``: with ``--optimize --storage <database URL>``, the heartbeat of each worker's
+  trials (default 60), so that the trial of a killed worker is failed and retried (:func:`database_storage`).
+
 ``sb3-mbrl plot curves|model`` draws learning curves and model diagnostics (see :mod:`sb3_mbrl.plots`).
 """
 
@@ -44,6 +50,9 @@ from sb3_mbrl.hyperparams_opt import PINNED_HYPERPARAMS
 from sb3_mbrl.zoo_registry import ZOO_BY_NAME, available_algorithms, register
 
 N_EVALUATIONS = 20
+#: Seconds between a worker's heartbeats in a database study (``--storage-heartbeat``); a trial whose worker has
+#: been silent for two of them is marked failed and retried once by the next worker that starts a trial.
+DB_HEARTBEAT_S = 60
 # Packages imported on demand when an env id is not registered (and the user did not name them in --gym-packages)
 ENV_PACKAGES = ("gymnasium_robotics",)
 
@@ -72,6 +81,18 @@ def _scan(argv: Sequence[str]) -> argparse.Namespace:
     parser.add_argument("--eval-env-kwargs", nargs="+")
     known, _ = parser.parse_known_args(list(argv))
     return known
+
+
+def _take_our_options(argv: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
+    """Split off the options that are sb3-mbrl's own (rl-zoo3 would refuse them): ``--seeds`` and
+    ``--storage-heartbeat``."""
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("--seeds", nargs="+", type=int)
+    parser.add_argument("--storage-heartbeat", type=int, default=DB_HEARTBEAT_S)
+    ours, rest = parser.parse_known_args(list(argv))
+    if ours.storage_heartbeat < 1:
+        raise SystemExit(f"--storage-heartbeat must be >= 1 second, got {ours.storage_heartbeat}")
+    return ours, rest
 
 
 def _yaml_entry(config: Path | str, env_id: str) -> dict[str, Any] | None:
@@ -110,6 +131,56 @@ def _check_storage(storage: str) -> None:
             "--storage logs/optuna/mbpo_pendulum.log; a database needs a URL, e.g. sqlite:///optuna.db or "
             "mysql://user@host/db."
         )
+
+
+def database_storage(url: str, heartbeat: int = DB_HEARTBEAT_S, attempts: int = 5) -> Any:
+    """
+    Optuna's ``RDBStorage`` for a ``--storage`` database URL (``postgresql://``, ``mysql://``, ``sqlite://``), with
+    heartbeats: a trial whose worker died (killed, out of memory, machine lost) stops beating and, once it has been
+    silent for ``2 * heartbeat`` seconds, the next worker that starts a trial marks it failed and enqueues one retry
+    with the same hyperparameters (Optuna's ``RetryFailedTrialCallback``, ``max_retry=1``). Without heartbeats such
+    a trial would stay ``RUNNING`` forever. Several workers that start at once may race to create the schema: the
+    storage is retried a few times.
+
+    :param url: SQLAlchemy database URL
+    :param heartbeat: seconds between heartbeats
+    :param attempts: tries to open the storage
+    :return: the storage
+    """
+    import inspect
+    import random
+    import time
+
+    import sqlalchemy.exc
+    from optuna.storages import RDBStorage, RetryFailedTrialCallback
+
+    # Optuna 4.x renamed failed_trial_callback to heartbeat_stale_trial_callback
+    name = ("heartbeat_stale_trial_callback" if "heartbeat_stale_trial_callback"
+            in inspect.signature(RDBStorage.__init__).parameters else "failed_trial_callback")
+    kwargs: dict[str, Any] = {"heartbeat_interval": heartbeat, "grace_period": 2 * heartbeat,
+                              name: RetryFailedTrialCallback(max_retry=1)}
+    for attempt in range(attempts):
+        try:
+            return RDBStorage(url, **kwargs)
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError):
+            if attempt == attempts - 1:
+                raise
+            time.sleep(0.5 + random.random())  # another worker is creating the tables
+    raise AssertionError("unreachable")
+
+
+def _create_study_with(storage_factory: Callable[[str], Any]) -> Callable[..., Any]:
+    """``optuna.create_study`` that opens a database URL with ``storage_factory`` (rl-zoo3 passes the string)."""
+    import optuna
+
+    create_study = optuna.create_study
+
+    def create(*args: Any, storage: Any = None, **kwargs: Any) -> Any:
+        if isinstance(storage, str) and "://" in storage:
+            storage = storage_factory(storage)
+        return create_study(*args, storage=storage, **kwargs)
+
+    return create
 
 
 def _rl_zoo_config(algo: str) -> Path | None:
@@ -242,7 +313,11 @@ def _check_available(registered: dict[str, type], argv: Sequence[str]) -> None:
 
 def train(argv: Sequence[str]) -> None:
     """``sb3-mbrl train``: rl-zoo3's ``train`` with sb3-mbrl's algorithms and defaults."""
+    ours, argv = _take_our_options(argv)
     _check_available(register(), argv)
+    if ours.seeds is not None:
+        train_seeds(argv, ours.seeds)
+        return
     full_argv = build_train_argv(argv)
     import_env_packages(full_argv)
     from rl_zoo3.train import train as zoo_train
@@ -260,7 +335,17 @@ def train(argv: Sequence[str]) -> None:
             "sb3-mbrl: pandas is not installed: the trials are run and stored (--storage) and the best one printed, "
             "but rl-zoo3's report (trials csv/pkl) will be skipped. `pip install pandas` to get it."
         )
+    patches: list[Any] = []
+    if optimizing and opts.storage is not None and "://" in opts.storage:
+        import optuna
+
+        def factory(url: str) -> Any:
+            return database_storage(url, ours.storage_heartbeat)
+
+        patches.append(mock.patch.object(optuna, "create_study", _create_study_with(factory)))
     try:
+        for patch in patches:
+            patch.start()
         if _scan(argv).eval_freq is None:
             # our default evaluation frequency: no evaluations of the random warm-up (rl-zoo3 builds its
             # EvalCallback by this module-level name; a user's --eval-freq keeps rl-zoo3's own callback)
@@ -278,6 +363,110 @@ def train(argv: Sequence[str]) -> None:
             print(f"sb3-mbrl: study finished; report skipped ({err})")
             return
         raise
+    finally:
+        for patch in patches:
+            patch.stop()
+
+
+def _option_value(argv: Sequence[str], *names: str) -> str | None:
+    value = None
+    for i, arg in enumerate(argv):
+        if arg in names and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif any(arg.startswith(name + "=") for name in names):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def _without_option(argv: Sequence[str], name: str) -> list[str]:
+    out: list[str] = []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+            continue
+        if arg == name:
+            skip = True
+            continue
+        if not arg.startswith(name + "="):
+            out.append(arg)
+    return out
+
+
+def train_seeds(argv: Sequence[str], seeds: Sequence[int], poll_s: float = 0.2, start_timeout_s: float = 300.0) -> None:
+    """
+    ``sb3-mbrl train ... --seeds 0 1 2 3 --n-jobs 2``: one ``sb3-mbrl train ... --seed k`` process per seed, at
+    most ``--n-jobs`` at a time (default 1), each with one torch thread (``OMP_NUM_THREADS=1``, ``--num-threads
+    1`` unless given). Runs land in ``logs/<algo>/<env>_<id>/`` as usual, one id per seed; a process is started only
+    once the previous one has created its run folder, so that two runs never pick the same id. ``sb3-mbrl plot
+    curves`` then draws their mean and spread.
+
+    :param argv: the ``train`` arguments, without ``--seeds``
+    :param seeds: the seeds
+    :param poll_s: seconds between checks of the running processes
+    :param start_timeout_s: how long to wait for a process's run folder before starting the next one anyway
+    """
+    import os
+    import subprocess
+    import time
+
+    from sb3_mbrl.plots import env_folder_name
+
+    opts = _scan(argv)
+    if opts.optimize:
+        raise SystemExit("sb3-mbrl: --seeds trains one run per seed; to tune with several workers, start the same "
+                         "`train --optimize --storage URL --study-name NAME` command once per worker instead")
+    if _option_value(argv, "--seed") is not None:
+        raise SystemExit("sb3-mbrl: give either --seed or --seeds, not both")
+    if len(set(seeds)) != len(seeds):
+        raise SystemExit(f"sb3-mbrl: --seeds has duplicates: {list(seeds)}")
+    n_jobs = int(_option_value(argv, "--n-jobs") or 1)
+    if n_jobs < 1:
+        raise SystemExit(f"sb3-mbrl: --n-jobs must be >= 1, got {n_jobs}")
+    child_argv = _without_option(argv, "--n-jobs")
+    if not opts.progress:
+        child_argv.append("--no-progress")  # interleaved progress bars are unreadable
+    full = _scan(build_train_argv(child_argv))
+    algo = full.algo or "mbpo"
+    env_id = full.env or ""
+    runs = Path(full.log_folder or "logs") / algo
+    prefix = env_folder_name(env_id) + "_"
+
+    def run_folders() -> set[str]:
+        if not runs.is_dir():
+            return set()
+        return {p.name for p in runs.iterdir() if p.is_dir() and p.name.startswith(prefix)}
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    running: dict[int, subprocess.Popen] = {}
+    failed: list[int] = []
+
+    def reap() -> None:
+        for seed, proc in list(running.items()):
+            code = proc.poll()
+            if code is not None:
+                del running[seed]
+                print(f"sb3-mbrl: seed {seed} {'finished' if code == 0 else f'failed (exit code {code})'}", flush=True)
+                if code != 0:
+                    failed.append(seed)
+
+    for seed in seeds:
+        while len(running) >= n_jobs:
+            reap()
+            time.sleep(poll_s)
+        before = run_folders()
+        cmd = [sys.executable, "-m", "sb3_mbrl.zoo", "train", *child_argv, "--seed", str(seed)]
+        print(f"sb3-mbrl: seed {seed}: {' '.join(cmd[2:])}", flush=True)
+        proc = subprocess.Popen(cmd, env=env)
+        running[seed] = proc
+        deadline = time.monotonic() + start_timeout_s
+        while proc.poll() is None and not (run_folders() - before) and time.monotonic() < deadline:
+            time.sleep(poll_s)
+    while running:
+        reap()
+        time.sleep(poll_s)
+    if failed:
+        raise SystemExit(f"sb3-mbrl: seeds {sorted(failed)} failed (their output is above)")
 
 
 def enjoy(argv: Sequence[str]) -> None:
@@ -308,7 +497,8 @@ def plot(argv: Sequence[str]) -> None:
 USAGE = """usage: sb3-mbrl {{train,enjoy,plot}} [options]
 
   train   rl-zoo3's train.py with sb3-mbrl's algorithms ({algos}); with no options, MBPO on Pendulum-v1
-          from the embedded config, logs in logs/mbpo/Pendulum-v1_<id>/. `sb3-mbrl train -h` lists rl-zoo3's options.
+          from the embedded config, logs in logs/mbpo/Pendulum-v1_<id>/. `sb3-mbrl train -h` lists rl-zoo3's options;
+          ours: --seeds 0 1 2 [--n-jobs 2] (one process per seed), --storage-heartbeat SECONDS (database studies)
   enjoy   rl-zoo3's enjoy.py (defaults: --algo mbpo --env Pendulum-v1 -f logs)
   plot    curves: learning curves against SB3 baselines; model: model prediction errors; diagnose RUN: the training
           diagnostics of one run (DiagnosticsCallback) next to its learning curve (`sb3-mbrl plot -h`)

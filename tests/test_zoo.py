@@ -220,6 +220,22 @@ def test_plots_do_not_import_the_cli():
     subprocess.run([sys.executable, "-c", code], check=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=120)
 
 
+def test_dyna_q_sampler_draws_only_valid_settings():
+    """Every sampled DynaQ configuration constructs (prioritized sweeping with 0 planning steps is refused, so the
+    sampler must not draw it)."""
+    zoo_algo = zoo_registry.ZOO_BY_NAME["dyna_q"]
+    cls = algorithm_class("dyna_q")
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=1))
+    seen = set()
+    for _ in range(150):
+        trial = study.ask()
+        sampled = zoo_algo.sampler(trial, 4, 1, {"using_her_replay_buffer": False, "her_kwargs": {}})
+        cls("TabularQPolicy", "sb3_mbrl/DynaMaze-v0", **sampled)
+        seen.add((sampled["n_planning_steps"] == 0, sampled.get("planning_mode")))
+        study.tell(trial, 0.0)
+    assert (True, None) in seen and (False, "prioritized") in seen and (False, "uniform") in seen
+
+
 def test_enjoy_without_requests_names_the_fix(monkeypatch):
     """rl-zoo3's enjoy imports requests without depending on it: one line naming the fix, not a traceback."""
     for module in ("rl_zoo3.enjoy", "rl_zoo3.load_from_hub"):
