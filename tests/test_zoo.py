@@ -13,7 +13,7 @@ import optuna
 import pytest
 import yaml
 
-from sb3_mbrl import MBPO, hyperparams_opt, zoo, zoo_registry
+from sb3_mbrl import MBPO, PETS, hyperparams_opt, zoo, zoo_registry
 
 REPO = Path(__file__).resolve().parents[1]
 TOP_CONFIGS = REPO / "zoo_configs"
@@ -393,6 +393,22 @@ def test_other_algorithms_train_from_yaml(algo, tmp_path):
     run_dir = tmp_path / "logs" / algo / f"{env_id.replace('/', '-')}_1"
     assert (run_dir / "evaluations.npz").is_file()
     run_cli("enjoy", "--algo", algo, "--env", env_id, "-f", str(tmp_path / "logs"), "--no-render", "-n", "200", cwd=tmp_path)
+
+
+def test_pets_mcts_trains_from_yaml(tmp_path):
+    """The Discrete-action PETS entry (CartPole-v1, planner 'mcts') trains and replays from the CLI."""
+    algorithm_class("pets")
+    overrides = ["learning_starts:50", "model_train_freq:100", "model_fit_kwargs:dict(max_epochs=2)",
+                 "model_kwargs:dict(n_members=2,n_elites=1,hidden_sizes=[16])",
+                 "planner_kwargs:dict(n_simulations=4,rollout_depth=2,n_rollouts=2)"]
+    run_cli("train", "--algo", "pets", "--env", "CartPole-v1", "-n", "200", "--eval-freq", "100", "--eval-episodes", "1",
+            "--no-progress", "-f", str(tmp_path / "logs"), "--hyperparams", *overrides, cwd=tmp_path)
+    run_dir = tmp_path / "logs" / "pets" / "CartPole-v1_1"
+    assert (run_dir / "evaluations.npz").is_file()
+    model = PETS.load(run_dir / "CartPole-v1.zip", device="cpu")
+    assert model.policy.planner == "mcts" and model.policy.make_search().n_simulations == 4
+    run_cli("enjoy", "--algo", "pets", "--env", "CartPole-v1", "-f", str(tmp_path / "logs"), "--no-render", "-n", "100",
+            cwd=tmp_path)
 
 
 # ---------------------------------------------------------------------------------------------------- logger

@@ -8,6 +8,10 @@
 # 500 for HalfCheetah), planning horizon 25 / 30, model layers 3x500 / 4x200, 5 model epochs after each
 # episode, one random episode before the first fit, 50 / 300 episodes. Other entries are untuned starting points
 # sized for a CPU (smaller populations, fewer particles). Results: pending.
+#
+# CartPole-v1 (Discrete actions) plans by Monte Carlo tree search through the learned ensemble (planner 'mcts',
+# docs/algorithms/mcts.md): the known CartPole termination, the learned reward, a small ensemble fitted long on
+# little data; tests/test_pets_mcts.py's learning check (300 steps) uses these settings.
 
 Pendulum-v1:
   n_timesteps: 3000
@@ -94,3 +98,16 @@ HalfCheetah-v5:
   propagation: 'fixed'
   learning_starts: 1000
   model_train_freq: 1000
+
+CartPole-v1:
+  n_timesteps: 1000
+  policy: 'MPCPolicy'
+  model_kwargs: {n_members: 3, n_elites: 3, hidden_sizes: [32, 32]}
+  model_fit_kwargs: {max_epochs: 50, patience: 50}
+  planner: 'mcts'
+  planner_kwargs:
+    n_simulations: 16
+    rollout_depth: 10
+    n_rollouts: 4
+  learning_starts: 100
+  model_train_freq: 50

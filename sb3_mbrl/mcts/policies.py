@@ -64,8 +64,8 @@ class MCTSPolicy(BasePolicy):
     :param model: the search model (:class:`~sb3_mbrl.common.planning.SearchModel`), a sequence of them (one per env of
         a batch), or None to bind it later with :meth:`set_env` or :meth:`set_model`
     :param mcts_kwargs: settings of :class:`~sb3_mbrl.common.planning.MCTS` under its own names (``n_simulations``,
-        ``selection``, ``c_uct``, ``c_puct``, ``gamma``, ``rollout_depth``, ``max_depth``, ``value_fn``, ``prior_fn``,
-        ``normalize_values``, ``dirichlet_alpha``, ``exploration_fraction``, ``temperature``)
+        ``selection``, ``c_uct``, ``c_puct``, ``gamma``, ``rollout_depth``, ``n_rollouts``, ``max_depth``, ``value_fn``,
+        ``prior_fn``, ``normalize_values``, ``dirichlet_alpha``, ``exploration_fraction``, ``temperature``)
     :param seed: seed of the searches' random numbers (one generator per row of a batch)
     """
 

@@ -30,7 +30,14 @@ from sb3_mbrl.common.utils import (
     resolve_termination,
     vec_env_task_key,
 )
-from sb3_mbrl.pets.policies import MPC_RESERVED, MPCPolicy, PlannerState, _row_seed, planning_autocast_dtype
+from sb3_mbrl.pets.policies import (
+    MPC_RESERVED,
+    MPCPolicy,
+    PlannerState,
+    _row_seed,
+    check_planner_action_space,
+    planning_autocast_dtype,
+)
 
 SelfPETS = TypeVar("SelfPETS", bound="PETS")
 
@@ -58,7 +65,16 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     The reward used for planning is ``reward_fn`` if given, else the known function of the task
     (:mod:`sb3_mbrl.common.tasks`), else the model's learned reward; terminations likewise come from
     ``termination_fn``, the known function, or a learned classifier (``learn_termination``), and a particle stops
-    collecting reward after its predicted termination. Both functions receive env-unit actions.
+    collecting reward after its predicted termination. Both functions receive env-unit actions (one-hot rows for
+    Discrete actions).
+
+    Discrete actions: ``planner="mcts"`` plans each action by Monte Carlo tree search
+    (:class:`~sb3_mbrl.common.planning.MCTS`, UCT with random rollouts by default) through the same ensemble (the
+    elites' mean) and the same reward and termination, and takes the most visited action; ``planner_kwargs`` go to
+    ``MCTS`` (``n_simulations``, ``rollout_depth``, ``n_rollouts``, ``selection``, ``gamma``, ...; defaults in
+    :data:`sb3_mbrl.pets.policies.PLANNER_DEFAULT_KWARGS`), and ``horizon``/``n_particles`` are not used. The search
+    statistics (root value, visit entropy, tree depth, model steps) are logged under ``planner/``
+    (docs/algorithms/mcts.md, "Over a learned model").
 
     Defaults are mbrl-lib's cart-pole PETS configuration (https://github.com/facebookresearch/mbrl-lib,
     ``pets_cartpole.yaml``): ensemble of 7 with 5 elites, 4 hidden layers of 200 (SiLU), model learning rate
@@ -73,7 +89,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     (``benchmarks/pets_planning_time.py``).
 
     :param policy: the policy, ``"MPCPolicy"`` (or the class)
-    :param env: the environment to learn from (if registered in Gym, can be str); Box actions with finite bounds
+    :param env: the environment to learn from (if registered in Gym, can be str); Box actions with finite bounds, or
+        Discrete actions with ``planner="mcts"``
     :param model_kwargs: keyword arguments of the dynamics model, :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel`,
         under its own names (``n_members``, ``n_elites``, ``hidden_sizes``, ``activation``, ``learning_rate``,
         ``weight_decays``, ``probabilistic``, ``obs_preprocess``, ...), merged over PETS's defaults
@@ -84,12 +101,16 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     :param model_fit_kwargs: keyword arguments of each model fit, :func:`~sb3_mbrl.common.models.fit_dynamics_model`
         (``batch_size``, ``holdout_ratio``, ``patience``, ``max_epochs``, ``max_time_s``, ...), merged over PETS's
         defaults ``dict(max_epochs=25, patience=25)`` (mbrl-lib: 25 epochs per fit, no early stop within them)
-    :param planner: trajectory optimiser: ``"cem"``, ``"icem"``, ``"mppi"`` or ``"random"`` (random shooting)
+    :param planner: trajectory optimiser for Box actions: ``"cem"``, ``"icem"``, ``"mppi"`` or ``"random"`` (random
+        shooting); ``"mcts"``: Monte Carlo tree search, for Discrete actions
     :param planner_kwargs: keyword arguments of the optimiser (``population_size``, ``iterations``, ...; see
-        :mod:`sb3_mbrl.common.planning`); for CEM the population defaults to 350
-    :param horizon: planning horizon in env steps
-    :param n_particles: particles per candidate action sequence (a multiple of ``n_elites`` for ``"fixed"``)
-    :param propagation: ``"fixed"`` (TS-infinity, default), ``"random"`` (TS1) or ``"mean"`` (expectation)
+        :mod:`sb3_mbrl.common.planning`), or of :class:`~sb3_mbrl.common.planning.MCTS` for ``"mcts"``; for CEM the
+        population defaults to 350
+    :param horizon: planning horizon in env steps (not used by ``"mcts"``)
+    :param n_particles: particles per candidate action sequence (a multiple of ``n_elites`` for ``"fixed"``; not used
+        by ``"mcts"``)
+    :param propagation: ``"fixed"`` (TS-infinity), ``"random"`` (TS1) or ``"mean"`` (expectation); None (default):
+        ``"fixed"``, or ``"mean"`` for ``"mcts"`` (its only choice)
     :param learning_starts: env steps of uniformly random actions before the first model fit
     :param model_train_freq: env steps between model fits after the first; -1 fits at the end of every episode
     :param buffer_size: capacity of the transition storage the model is fitted on (an SB3 ``ReplayBuffer``)
@@ -120,7 +141,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     policy: MPCPolicy
     policy_class: type[MPCPolicy]
     replay_buffer: ReplayBuffer
-    action_space: spaces.Box  # checked by check_model_based_spaces(kind="continuous")
+    action_space: spaces.Box | spaces.Discrete  # checked by check_model_based_spaces (Discrete: planner="mcts")
 
     def __init__(
         self,
@@ -132,7 +153,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         planner_kwargs: dict[str, Any] | None = None,
         horizon: int = 15,
         n_particles: int = 20,
-        propagation: str = "fixed",
+        propagation: str | None = None,
         learning_starts: int = 200,
         model_train_freq: int = -1,
         buffer_size: int = 1_000_000,
@@ -151,8 +172,12 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     ):
         if env is not None:
             env = maybe_make_env(env, verbose)
-            # before BaseAlgorithm's own assertions: clear errors for what PETS cannot plan in
-            check_model_based_spaces(env.observation_space, env.action_space, "PETS", kind="continuous")
+            # before BaseAlgorithm's own assertions: clear errors for what PETS cannot plan in (load() builds the agent
+            # with the default planner first, and sets the saved one before _setup_model)
+            if _init_setup_model:
+                check_planner_action_space(env.action_space, planner, "PETS")
+            kind = "discrete" if isinstance(env.action_space, spaces.Discrete) else "continuous"
+            check_model_based_spaces(env.observation_space, env.action_space, "PETS", kind=kind)
         if model_train_freq == 0 or model_train_freq < -1:
             raise ValueError(
                 f"model_train_freq must be a positive number of env steps, or -1 (episode ends), got {model_train_freq}"
@@ -205,6 +230,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     def _setup_model(self) -> None:
         if getattr(self, "observation_space", None) is None:
             raise ValueError("PETS needs an env to build its model: pass env=..., or use PETS.load(path, env=...)")
+        check_planner_action_space(self.action_space, self.planner, "PETS")
         self.set_random_seed(self.seed)
         self.model_based_state = ModelBasedState.of(self)  # load(): agents saved before it held the counters apart
         if self._planner_seed is None:
@@ -366,7 +392,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         actions = self.policy.plan(obs, self._train_state).cpu().numpy()
         for key, value in self.policy.last_planner_stats.items():
             self.logger.record_mean(f"planner/{key}", value)
-        return actions.reshape(self.env.num_envs, *self.action_space.shape).astype(self.action_space.dtype)
+        shape = self.action_space.shape or ()  # () for Discrete actions
+        return actions.reshape(self.env.num_envs, *shape).astype(self.action_space.dtype)
 
     def _store_transition(
         self, actions: np.ndarray, new_obs: np.ndarray, rewards: np.ndarray, dones: np.ndarray, infos: list[dict]

@@ -21,7 +21,9 @@ from stable_baselines3.common.utils import get_device
 from sb3_mbrl.common.model_settings import MODEL_SIGNATURE_DEFAULTS, resolve_model_kwargs
 from sb3_mbrl.common.models import PROPAGATIONS, EnsembleDynamicsModel
 from sb3_mbrl.common.planning import (
+    MCTS,
     CEMOptimizer,
+    DynamicsModelSimulator,
     ICEMOptimizer,
     MPPIOptimizer,
     RandomShootingOptimizer,
@@ -51,9 +53,61 @@ PLANNERS: dict[str, type[TrajectoryOptimizer]] = {
     "random": RandomShootingOptimizer,
 }
 
+#: ``planner=`` names of tree searches over Discrete actions (``planner_kwargs`` go to
+#: :class:`~sb3_mbrl.common.planning.MCTS`).
+TREE_PLANNERS: tuple[str, ...] = ("mcts",)
+
+#: Every ``planner=`` name.
+PLANNER_NAMES: tuple[str, ...] = (*sorted(PLANNERS), *TREE_PLANNERS)
+
 #: Defaults applied under the user's ``planner_kwargs``: mbrl-lib's cart-pole PETS configuration for CEM
-#: (population 350; 5 iterations, 10% elites and momentum 0.1 are also CEMOptimizer's own defaults).
-PLANNER_DEFAULT_KWARGS: dict[str, dict[str, Any]] = {"cem": {"population_size": 350}}
+#: (population 350; 5 iterations, 10% elites and momentum 0.1 are also CEMOptimizer's own defaults); for MCTS a search
+#: sized for a learned model on a CPU (see docs/algorithms/mcts.md, "Over a learned model").
+PLANNER_DEFAULT_KWARGS: dict[str, dict[str, Any]] = {
+    "cem": {"population_size": 350},
+    "mcts": {"n_simulations": 32, "rollout_depth": 10, "n_rollouts": 4},
+}
+
+# keys of planner_kwargs that the policy sets itself
+TRAJECTORY_RESERVED = ("horizon", "generator", "device", "action_low", "action_high")
+MCTS_RESERVED = ("model", "action_space", "seed")
+
+#: The search statistics of planner="mcts" (:attr:`SearchResult.stats <sb3_mbrl.common.planning.SearchResult>`) kept
+#: in ``last_planner_stats`` (mean over the rows) and logged by PETS under ``planner/``.
+MCTS_STATS: tuple[str, ...] = ("root_value", "visit_entropy", "max_depth", "model_steps")
+
+
+def resolve_propagation(planner: str, propagation: str | None) -> str:
+    """``propagation`` or, for None, the planner's default: ``"mean"`` for tree search, ``"fixed"`` otherwise."""
+    if propagation is None:
+        return "mean" if planner in TREE_PLANNERS else "fixed"
+    return propagation
+
+
+def check_planner_action_space(action_space: spaces.Space, planner: str, name: str = "PETS") -> None:
+    """
+    Raise one ``ValueError`` naming the fix when ``planner`` is unknown or cannot plan in ``action_space``: tree search
+    needs Discrete actions, the trajectory optimisers need a Box (whose bounds :func:`check_box_action_space` checks).
+    """
+    if planner not in PLANNER_NAMES:
+        raise ValueError(f"planner must be one of {list(PLANNER_NAMES)}, got {planner!r}")
+    if planner in TREE_PLANNERS and not isinstance(action_space, spaces.Discrete):
+        raise ValueError(
+            f"{name}(planner={planner!r}) searches a tree over Discrete actions, got {action_space}: for Box actions use "
+            "a trajectory optimiser, planner='cem' (or 'icem', 'mppi', 'random'); other spaces need an action wrapper "
+            "that exposes a Discrete space."
+        )
+    if planner in TREE_PLANNERS and int(cast(spaces.Discrete, action_space).start) != 0:
+        raise ValueError(
+            f"{name}(planner={planner!r}) needs a Discrete action space starting at 0 (the dynamics model one-hot "
+            f"encodes the action index), got {action_space}: shift it with an action wrapper."
+        )
+    if planner not in TREE_PLANNERS and isinstance(action_space, spaces.Discrete):
+        raise ValueError(
+            f"{name}(planner={planner!r}) optimises continuous action sequences, got {action_space}: for Discrete "
+            "actions pass planner='mcts' (tree search over the learned model), or use sb3_mbrl.DynaDQN (Dyna-style DQN "
+            "on the same dynamics model)."
+        )
 
 #: ``planning_dtype`` names: the dtype of the model's matmuls while planning (``torch.autocast``).
 PLANNING_DTYPES: dict[str, th.dtype | None] = {
@@ -88,7 +142,9 @@ class PlannerState:
     """
     The warm-start memory of :class:`MPCPolicy` for a batch of environments: per env, one trajectory optimiser
     (with its own seeded torch generator and any memory of its own, such as iCEM's shifted elites) and the last
-    plan, shifted by one step to initialise the next optimisation.
+    plan, shifted by one step to initialise the next optimisation. With ``planner="mcts"`` a row holds its generator
+    only: each search starts a new tree (a learned model's predicted child is not the real next state, so no subtree
+    is kept), its random numbers drawn from the row's generator.
 
     :param policy: the policy whose planner settings are used
     :param stream: index of this state's random stream (e.g. 0 for training, 1 for ``predict``), so that
@@ -103,7 +159,7 @@ class PlannerState:
         self.plans: list[th.Tensor | None] = []
 
     def __len__(self) -> int:
-        return len(self.optimizers)
+        return len(self.generators)
 
     def resize(self, n_rows: int) -> None:
         """Hold ``n_rows`` envs; a new size starts every row afresh (new optimisers, seeded generators)."""
@@ -112,7 +168,10 @@ class PlannerState:
         self.generators = [
             th.Generator(device=self.policy.device).manual_seed(self._seed(row)) for row in range(n_rows)
         ]
-        self.optimizers = [self.policy.make_optimizer(gen) for gen in self.generators]
+        if self.policy.planner in TREE_PLANNERS:
+            self.optimizers = []  # the policy's search, seeded from the row's generator at each step
+        else:
+            self.optimizers = [self.policy.make_optimizer(gen) for gen in self.generators]
         self.plans = [None] * n_rows
 
     def _seed(self, row: int) -> int:
@@ -126,7 +185,8 @@ class PlannerState:
         """Forget the warm start (and the optimisers' own memory) of ``rows`` (default: all), e.g. at episode starts."""
         for row in range(len(self)) if rows is None else rows:
             self.plans[int(row)] = None
-            self.optimizers[int(row)].reset()
+            if self.optimizers:
+                self.optimizers[int(row)].reset()
 
     def reseed(self, observation: th.Tensor) -> None:
         """
@@ -167,8 +227,19 @@ class MPCPolicy(BasePolicy):
     state passed in only (the same ``(observation, state)`` gives the same action, also for two policies with the
     same weights and ``planner_seed``). With ``deterministic=False`` the random numbers run on from the seed.
 
+    Discrete actions: ``planner="mcts"`` searches a tree over the actions instead
+    (:class:`~sb3_mbrl.common.planning.MCTS`, UCT by default) through the same model
+    (:class:`~sb3_mbrl.common.planning.DynamicsModelSimulator`: the elites' mean, ``propagation="mean"``, with the
+    model's ``reward_fn``/``termination_fn`` or learned heads; the functions receive one-hot actions), and takes the most
+    visited action. ``planner_kwargs`` go to ``MCTS`` over :data:`PLANNER_DEFAULT_KWARGS` (``n_simulations``,
+    ``rollout_depth``, ``n_rollouts``, ``selection``, ``gamma``, ``max_depth``, ``dirichlet_alpha``, ``temperature``,
+    ...); ``horizon`` and ``n_particles`` are not used. ``deterministic=True`` searches with temperature 0 and no root
+    noise, its random numbers (rollouts, ties) seeded from ``planner_seed`` and the observation; the state carries no
+    warm start (each search grows a new tree). :attr:`last_planner_stats` then holds the search statistics
+    :data:`MCTS_STATS` and ``time_s``.
+
     :param observation_space: flat Box observation space
-    :param action_space: bounded Box action space
+    :param action_space: bounded Box action space (Discrete with ``planner="mcts"``)
     :param model_kwargs: keyword arguments of the dynamics model, :class:`EnsembleDynamicsModel`, under its own names
         (``n_members``, ``n_elites``, ``hidden_sizes``, ``activation``, ``learning_rate``, ``weight_decays``,
         ``probabilistic``, ``obs_preprocess``, ...), merged over :attr:`MODEL_DEFAULTS` (the model's defaults with
@@ -180,13 +251,16 @@ class MPCPolicy(BasePolicy):
         learned reward
     :param termination_fn: known termination ``f(obs, action, next_obs) -> (batch,) bool``; particles stop collecting
         reward after a predicted termination
-    :param planner: ``"cem"``, ``"icem"``, ``"mppi"`` or ``"random"`` (random shooting)
-    :param planner_kwargs: keyword arguments of the planner's optimiser (population size, iterations, ...), on top of
-        :data:`PLANNER_DEFAULT_KWARGS`
-    :param horizon: planning horizon (steps)
-    :param n_particles: particles per action sequence (a multiple of ``n_elites`` with ``propagation="fixed"``)
+    :param planner: ``"cem"``, ``"icem"``, ``"mppi"`` or ``"random"`` (random shooting) for Box actions; ``"mcts"``
+        (Monte Carlo tree search) for Discrete actions
+    :param planner_kwargs: keyword arguments of the planner's optimiser (population size, iterations, ...) or of
+        :class:`~sb3_mbrl.common.planning.MCTS`, on top of :data:`PLANNER_DEFAULT_KWARGS`
+    :param horizon: planning horizon (steps); not used by ``"mcts"`` (its depth: ``rollout_depth``, ``max_depth``)
+    :param n_particles: particles per action sequence (a multiple of ``n_elites`` with ``propagation="fixed"``); not
+        used by ``"mcts"``
     :param propagation: ``"fixed"`` (TS-infinity: each particle keeps one elite), ``"random"`` (TS1) or
-        ``"mean"`` (the elites' mean, no sampling)
+        ``"mean"`` (the elites' mean, no sampling); None: ``"fixed"``, or ``"mean"`` for ``"mcts"`` (the only choice
+        there: a tree node is one predicted state)
     :param planning_dtype: None / ``"float32"``, or ``"bfloat16"`` / ``"float16"`` to run the model's matmuls under
         ``torch.autocast`` while planning (states and returns stay float32)
     :param planner_seed: seed of the planners' random generators (one generator per env and per memory)
@@ -211,17 +285,30 @@ class MPCPolicy(BasePolicy):
         planner_kwargs: dict[str, Any] | None = None,
         horizon: int = 15,
         n_particles: int = 20,
-        propagation: str = "fixed",
+        propagation: str | None = None,
         planning_dtype: str | None = None,
         planner_seed: int = 0,
         device: th.device | str = "auto",
     ):
         super().__init__(observation_space, action_space, squash_output=False)
-        check_box_action_space(action_space, "MPCPolicy")
-        if planner not in PLANNERS:
-            raise ValueError(f"planner must be one of {sorted(PLANNERS)}, got {planner!r}")
+        check_planner_action_space(action_space, planner, "MPCPolicy")
+        tree = planner in TREE_PLANNERS
+        if not tree:
+            check_box_action_space(action_space, "MPCPolicy")
+        propagation = resolve_propagation(planner, propagation)
         if propagation not in PROPAGATIONS:
             raise ValueError(f"propagation must be one of {PROPAGATIONS}, got {propagation!r}")
+        if tree and propagation != "mean":
+            raise ValueError(
+                f"planner={planner!r} needs propagation='mean' (the elites' mean, the default for tree search), got "
+                f"{propagation!r}: a tree node stands for one predicted state, and a one-row step with 'fixed' or "
+                "'random' would always use the first elite."
+            )
+        if tree and planning_autocast_dtype(planning_dtype) is not None:
+            raise ValueError(
+                f"planning_dtype={planning_dtype!r} is for the batched trajectory planners: planner={planner!r} steps "
+                "one state at a time, where autocast only adds overhead; pass planning_dtype=None"
+            )
         if n_particles < 1:
             raise ValueError(f"n_particles must be >= 1, got {n_particles}")
         if horizon < 1:
@@ -229,12 +316,19 @@ class MPCPolicy(BasePolicy):
         model_kwargs = resolve_model_kwargs("MPCPolicy", model_kwargs, self.MODEL_DEFAULTS, MPC_RESERVED)
         n_elites = model_kwargs.get("n_elites", MODEL_SIGNATURE_DEFAULTS["n_elites"])
         planner_kwargs = dict(planner_kwargs or {})
-        for reserved in ("horizon", "generator", "device", "action_low", "action_high"):
+        for reserved in MCTS_RESERVED if tree else TRAJECTORY_RESERVED:
             if reserved in planner_kwargs:
                 raise ValueError(
                     f"planner_kwargs must not set {reserved!r}: the policy sets it"
                     + (" (use the horizon argument)" if reserved == "horizon" else "")
+                    + (" (use planner_seed)" if reserved == "seed" else "")
                 )
+        if tree and (horizon != 15 or n_particles != 20):
+            warnings.warn(
+                f"planner={planner!r} does not use horizon={horizon} nor n_particles={n_particles}: the depth of the "
+                "search is planner_kwargs' rollout_depth (and max_depth), and a tree node is one predicted state.",
+                stacklevel=2,
+            )
         if propagation == "fixed" and n_particles % n_elites != 0:
             warnings.warn(
                 f"n_particles={n_particles} is not a multiple of n_elites={n_elites}: with propagation='fixed' the "
@@ -266,11 +360,20 @@ class MPCPolicy(BasePolicy):
             reward_fn=reward_fn,
             device=self._device,
         )
-        box = cast(spaces.Box, action_space)  # checked by check_box_action_space
-        self.action_low = th.as_tensor(box.low, dtype=th.float32, device=self._device).reshape(-1)
-        self.action_high = th.as_tensor(box.high, dtype=th.float32, device=self._device).reshape(-1)
+        self.search_model: DynamicsModelSimulator | None = None
+        self._search: MCTS | None = None
+        if tree:
+            # the model's own reward and termination (functions or learned heads), with one-hot actions
+            self.search_model = DynamicsModelSimulator(self.dynamics_model, propagation="mean")
+        else:
+            box = cast(spaces.Box, action_space)  # checked by check_box_action_space
+            self.action_low = th.as_tensor(box.low, dtype=th.float32, device=self._device).reshape(-1)
+            self.action_high = th.as_tensor(box.high, dtype=th.float32, device=self._device).reshape(-1)
         try:  # build one optimiser now: bad planner_kwargs fail at construction, not at the first action
-            self.make_optimizer(None)
+            if tree:
+                self._search = self.make_search()
+            else:
+                self.make_optimizer(None)
         except TypeError as err:
             raise ValueError(f"Invalid planner_kwargs for planner={planner!r}: {err}") from err
         self._predict_state = PlannerState(self, stream=1)
@@ -303,10 +406,24 @@ class MPCPolicy(BasePolicy):
 
     def make_optimizer(self, generator: th.Generator | None) -> TrajectoryOptimizer:
         """A fresh trajectory optimiser with this policy's settings, drawing from ``generator``."""
+        if self.planner not in PLANNERS:
+            raise ValueError(f"planner={self.planner!r} has no trajectory optimiser: make_search() builds its search")
         kwargs = {**PLANNER_DEFAULT_KWARGS.get(self.planner, {}), **self.planner_kwargs}
         return PLANNERS[self.planner](
             self.action_low, self.action_high, horizon=self.horizon, generator=generator, device=self._device, **kwargs
         )
+
+    def make_search(self, seed: int | None = None) -> MCTS:
+        """
+        A tree search with this policy's settings (``planner="mcts"``) through the policy's dynamics model.
+
+        :param seed: seed of the search's random numbers (:meth:`plan` reseeds its search at every step)
+        :return: the :class:`~sb3_mbrl.common.planning.MCTS`
+        """
+        if self.search_model is None:
+            raise ValueError(f"planner={self.planner!r} is a trajectory optimiser: make_optimizer() builds it")
+        kwargs = {**PLANNER_DEFAULT_KWARGS.get(self.planner, {}), **self.planner_kwargs}
+        return MCTS(self.search_model, self.action_space, **kwargs, seed=seed)
 
     def make_planner_state(self, stream: int) -> PlannerState:
         """A new, empty warm-start memory with its own random stream (see :class:`PlannerState`)."""
@@ -316,13 +433,15 @@ class MPCPolicy(BasePolicy):
     def plan(self, observation: th.Tensor, state: PlannerState, deterministic: bool = False) -> th.Tensor:
         """
         One MPC step for a batch of observations: one optimisation per row, warm-started from that row's
-        shifted previous plan in ``state``, which then holds the new plans.
+        shifted previous plan in ``state``, which then holds the new plans (``planner="mcts"``: one tree search per
+        row).
 
         :param observation: ``(batch, obs_dim)`` observations
         :param state: the warm-start memory (resized to the batch if needed)
         :param deterministic: seed the random numbers from ``planner_seed`` and the observation first (see the class
-            docstring)
-        :return: the first action of each plan, ``(batch, action_dim)``, inside the action bounds
+            docstring); with ``"mcts"`` also take the most visited action without root noise
+        :return: the first action of each plan, ``(batch, action_dim)``, inside the action bounds (``"mcts"``: the
+            actions, ``(batch,)`` integers)
         """
         start = time.perf_counter()
         obs = th.as_tensor(observation, device=self._device).float()
@@ -330,6 +449,8 @@ class MPCPolicy(BasePolicy):
         state.resize(obs.shape[0])
         if deterministic:
             state.reseed(obs)
+        if self._search is not None:
+            return self._plan_search(obs, state, deterministic, start)
         actions = []
         stats: dict[str, float] = {}
         for row in range(obs.shape[0]):
@@ -352,6 +473,29 @@ class MPCPolicy(BasePolicy):
         stats["time_s"] = time.perf_counter() - start
         self.last_planner_stats = stats
         return th.stack(actions)
+
+    def _plan_search(self, obs: th.Tensor, state: PlannerState, deterministic: bool, start: float) -> th.Tensor:
+        """:meth:`plan` for ``planner="mcts"``: one tree search per row, seeded from the row's generator."""
+        assert self._search is not None
+        search = self._search
+        actions = []
+        stats = dict.fromkeys(MCTS_STATS, 0.0)
+        rows = obs.cpu().numpy()
+        for row, generator in enumerate(state.generators):
+            # the search's random numbers (rollouts, ties, root noise) come from the row's generator: reseeded from the
+            # observation with deterministic=True, running on otherwise
+            seed = int(th.randint(0, 2**62, (1,), generator=generator, device=generator.device).item())
+            search.reset(seed)
+            if deterministic:
+                result = search.search(rows[row], temperature=0.0, add_exploration_noise=False)
+            else:
+                result = search.search(rows[row])
+            actions.append(result.action)
+            for key in MCTS_STATS:
+                stats[key] += result.stats[key] / len(rows)
+        stats["time_s"] = time.perf_counter() - start
+        self.last_planner_stats = stats
+        return th.as_tensor(actions, dtype=th.long, device=self._device)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         assert isinstance(observation, th.Tensor)

@@ -9,6 +9,7 @@ from sb3_mbrl.common.planning.icem import ICEMOptimizer, colored_noise
 from sb3_mbrl.common.planning.mcts import (
     MCTS,
     SELECTIONS,
+    BatchRolloutModel,
     MinMaxStats,
     Node,
     PriorFn,
@@ -41,6 +42,7 @@ __all__ = [
     "MCTS",
     "PROPAGATION_METHODS",
     "SELECTIONS",
+    "BatchRolloutModel",
     "CEMOptimizer",
     "DynamicsModelProtocol",
     "DynamicsModelSimulator",

@@ -11,7 +11,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, cast, runtime_checkable
 
 import numpy as np
 from gymnasium import spaces
@@ -45,6 +45,25 @@ class SearchModel(Protocol):
 
     def observation(self, state: Any) -> Any:
         """What ``value_fn`` and ``prior_fn`` receive for ``state`` (an observation; MuZero: the latent state)."""
+        ...
+
+
+@runtime_checkable
+class BatchRolloutModel(Protocol):
+    """
+    A :class:`SearchModel` that can also step several rollouts from one state at once (one batched model call per
+    step, e.g. :class:`~sb3_mbrl.common.planning.DynamicsModelSimulator`); :class:`MCTS` uses it with
+    ``n_rollouts > 1``, and steps the rollouts one by one through :meth:`SearchModel.step` for other models.
+    """
+
+    def rollout(self, state: Any, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
+        """
+        ``n`` rollouts from ``state``, row ``i`` taking the actions ``actions[i]`` (``(n, depth)``, in the action space).
+
+        :return: rewards ``(n, depth)``, terminations ``(n, depth)`` (bool; entries after a row's first termination
+            are ignored) and the ``n`` observations reached (what ``value_fn`` receives; read only for the rows that
+            never terminated)
+        """
         ...
 
 
@@ -158,7 +177,9 @@ class MCTS:
        the new node gets the priors of its actions (``prior_fn`` of its observation, uniform without one).
     3. **Simulation**: the new node is evaluated by a random rollout of ``rollout_depth`` steps (uniform actions,
        discounted rewards until termination), plus ``gamma^k * value_fn`` of the state reached if ``value_fn`` is given
-       (``rollout_depth=0``: ``value_fn`` alone; neither: 0). A terminal node is worth 0.
+       (``rollout_depth=0``: ``value_fn`` alone; neither: 0). A terminal node is worth 0. With ``n_rollouts > 1`` the
+       value is the mean of that many rollouts, stepped together by a :class:`BatchRolloutModel` (one batched model
+       call per step, e.g. a learned model), else one after the other.
     4. **Backpropagation**: the discounted return ``G <- r + gamma * G`` is added to every node on the path.
 
     The root is expanded before the first simulation. ``dirichlet_alpha`` mixes Dirichlet noise into the root's priors,
@@ -177,6 +198,8 @@ class MCTS:
     :param c_puct: exploration constant of PUCT (MuZero's ``c1 = 1.25``)
     :param gamma: discount factor of the backed-up returns and rollouts
     :param rollout_depth: number of random steps of the rollout that evaluates a new node (0: no rollout)
+    :param n_rollouts: number of random rollouts averaged to evaluate a new node (batched when the model is a
+        :class:`BatchRolloutModel`)
     :param max_depth: depth beyond which nodes are not expanded (evaluated only); None for no limit
     :param value_fn: optional ``value_fn(observation) -> float``, the value at the end of a rollout (or of the node
         itself with ``rollout_depth=0``)
@@ -200,6 +223,7 @@ class MCTS:
         c_puct: float = 1.25,
         gamma: float = 0.99,
         rollout_depth: int = 20,
+        n_rollouts: int = 1,
         max_depth: int | None = None,
         value_fn: ValueFn | None = None,
         prior_fn: PriorFn | None = None,
@@ -220,6 +244,8 @@ class MCTS:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
         if rollout_depth < 0:
             raise ValueError(f"rollout_depth must be >= 0, got {rollout_depth}")
+        if n_rollouts < 1:
+            raise ValueError(f"n_rollouts must be >= 1, got {n_rollouts}")
         if max_depth is not None and max_depth < 1:
             raise ValueError(f"max_depth must be >= 1 or None, got {max_depth}")
         if dirichlet_alpha is not None and dirichlet_alpha <= 0:
@@ -229,6 +255,7 @@ class MCTS:
         if temperature < 0:
             raise ValueError(f"temperature must be >= 0, got {temperature}")
         self.model = model
+        self._batched = isinstance(model, BatchRolloutModel)
         self.action_space = discrete
         self.n_actions = int(discrete.n)
         self.action_start = int(discrete.start)
@@ -238,6 +265,7 @@ class MCTS:
         self.c_puct = float(c_puct)
         self.gamma = float(gamma)
         self.rollout_depth = int(rollout_depth)
+        self.n_rollouts = int(n_rollouts)
         self.max_depth = max_depth
         self.value_fn = value_fn
         self.prior_fn = prior_fn
@@ -373,8 +401,43 @@ class MCTS:
         return q + self.c_puct * node.priors * math.sqrt(max(total, 1.0)) / (1.0 + visits)
 
     def _evaluate(self, node: Node) -> float:
-        """3. Simulation: random rollout of ``rollout_depth`` steps, then ``value_fn`` if given."""
-        state, value, discount = node.state, 0.0, 1.0
+        """3. Simulation: ``n_rollouts`` random rollouts of ``rollout_depth`` steps, then ``value_fn`` if given."""
+        if self.n_rollouts == 1 or self.rollout_depth == 0:
+            return self._rollout(node.state)
+        if self._batched:
+            return self._batch_rollout(node.state)
+        return float(np.mean([self._rollout(node.state) for _ in range(self.n_rollouts)]))
+
+    def _batch_rollout(self, state: Any) -> float:
+        """The mean return of ``n_rollouts`` rollouts stepped together by the model (:class:`BatchRolloutModel`)."""
+        n, depth = self.n_rollouts, self.rollout_depth
+        actions = self.action_start + self.rng.integers(self.n_actions, size=(n, depth))
+        rewards, terminated, observations = cast(BatchRolloutModel, self.model).rollout(state, actions)
+        rewards = np.asarray(rewards, dtype=np.float64)
+        terminated = np.asarray(terminated, dtype=bool)
+        if rewards.shape != (n, depth) or terminated.shape != (n, depth):
+            raise ValueError(
+                f"model.rollout must return rewards and terminations of shape {(n, depth)}, got {rewards.shape} and "
+                f"{terminated.shape}"
+            )
+        # a row collects the reward of the step on which it terminates, and nothing afterwards
+        ended_before = np.concatenate([np.zeros((n, 1), dtype=bool), np.cumsum(terminated, axis=1)[:, :-1] > 0], axis=1)
+        live_rewards = np.where(ended_before, 0.0, rewards)
+        if not np.isfinite(live_rewards).all():
+            raise FloatingPointError("The model returned non-finite rollout rewards; refusing to back them up")
+        values = live_rewards @ (self.gamma ** np.arange(depth))
+        self._model_steps += int((~ended_before).sum())
+        if self.value_fn is not None:
+            for row in np.flatnonzero(~terminated.any(axis=1)):
+                estimate = float(self.value_fn(observations[row]))
+                if not math.isfinite(estimate):
+                    raise FloatingPointError(f"value_fn returned {estimate}; refusing to back it up")
+                values[row] += self.gamma**depth * estimate
+        return float(values.mean())
+
+    def _rollout(self, state: Any) -> float:
+        """One random rollout of ``rollout_depth`` steps from ``state``, then ``value_fn`` if given."""
+        value, discount = 0.0, 1.0
         for _ in range(self.rollout_depth):
             state, reward, terminated = self._step(state, int(self.rng.integers(self.n_actions)))
             value += discount * reward
@@ -420,5 +483,5 @@ class MCTS:
     def __repr__(self) -> str:
         return (
             f"MCTS(selection={self.selection!r}, n_simulations={self.n_simulations}, n_actions={self.n_actions}, "
-            f"gamma={self.gamma}, rollout_depth={self.rollout_depth})"
+            f"gamma={self.gamma}, rollout_depth={self.rollout_depth}, n_rollouts={self.n_rollouts})"
         )

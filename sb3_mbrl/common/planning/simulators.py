@@ -6,14 +6,17 @@ restores a Gymnasium env's state, and a learned dynamics model with the task's k
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any, NamedTuple, cast
 
 import gymnasium as gym
 import numpy as np
 import torch as th
 
 from sb3_mbrl.common import tasks
+from sb3_mbrl.common.models.dynamics import EnsembleDynamicsModel, ModelPredictionError
+from sb3_mbrl.common.models.ensemble import EnsembleLinear, EnsembleMLP
 from sb3_mbrl.common.planning.trajectory import DynamicsModelProtocol
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn, check_fn_output
 
@@ -240,22 +243,186 @@ class EnvSimulator:
         return f"EnvSimulator({type(self.env.unwrapped).__name__}, mode={self.mode!r})"
 
 
+class _EliteMeanNetwork:
+    """
+    The elites' mean prediction of an :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel` over Discrete actions
+    (single Gaussian or MSE head), what ``model.sample(obs, action, propagation="mean")`` returns, for the few rows of a
+    tree search.
+
+    ``model.sample`` gathers the elites' weights out of every layer at each call, a large part of a step of one row
+    (a copy of about 2.5 MB for the default ensemble of 4 x 200). Here they are gathered once, with the normalised one-hot rows
+    of the actions, and again when the model changes: the cache is keyed on the storage and version counter of every
+    parameter and buffer the prediction reads (an optimiser step, a refit, ``load_state_dict`` or new elites all bump
+    them), and :meth:`check` (at the root of every search) compares one row with ``model.sample``, which also catches
+    changes the counters miss (writes through ``tensor.data``): a mismatch gathers again, and if the two still disagree
+    (the model's forward pass changed), :attr:`active` turns False and the simulator calls ``model.sample`` from then on.
+
+    :param model: the ensemble
+    """
+
+    def __init__(self, model: EnsembleDynamicsModel) -> None:
+        self.model = model
+        self.active = True
+        self._key: tuple[tuple[int, int], ...] | None = None
+        self._step: tuple[int, ...] | None = None
+        self._weights: list[th.Tensor] = []
+        self._biases: list[th.Tensor] = []
+        self._tensors: list[th.Tensor] = []
+        self._watched: list[th.Tensor] = []
+        self._activation: Callable[[th.Tensor], th.Tensor] = model.net.activation
+        self._target_mean = self._target_std = th.zeros(0)
+        self._obs_mean = self._obs_std = self._action_rows = th.zeros(0)
+        self.one_hot = th.eye(model.act_dim, device=model.device)  # row a: the model's encoding of action a
+        self.find_tensors()
+
+    @staticmethod
+    def supports(model: Any, propagation: str) -> bool:
+        """Whether the fast path computes exactly what ``model.sample`` would for these settings."""
+        return (
+            type(model) is EnsembleDynamicsModel
+            and model.discrete_actions
+            and propagation == "mean"  # the elites' mean: no sampling, whatever ``deterministic`` says
+            and model.n_components == 1
+            and model.autocast_dtype is None
+            and type(model.net) is EnsembleMLP
+        )
+
+    def _layers(self) -> list[EnsembleLinear]:
+        return list(cast(Iterable[EnsembleLinear], self.model.net.layers))
+
+    def find_tensors(self) -> None:
+        """
+        Look up the parameters and buffers the prediction reads (again at each search's root, in case the model's
+        modules or tensors were replaced rather than changed in place).
+        """
+        model = self.model
+        tensors: list[th.Tensor] = [t for layer in self._layers() for t in (layer.weight, layer.bias)]
+        tensors += [model.elite_idx, model.input_normalizer.mean, model.input_normalizer.std]
+        tensors += [model.target_normalizer.mean, model.target_normalizer.std]
+        self._tensors = tensors
+        # watched at every step (an optimiser step or a refit bumps every weight; elites and normalisers on their own)
+        self._watched = [tensors[0], *tensors[-6:]]
+
+    def _full_key(self) -> tuple[tuple[int, int], ...]:
+        return tuple((t.data_ptr(), t._version) for t in self._tensors)
+
+    def _step_key(self) -> tuple[int, ...]:
+        return tuple(t._version for t in self._watched)
+
+    def refresh(self, obs: th.Tensor, index: th.Tensor, full: bool = False) -> bool:
+        """
+        Gather the elites' weights if the model's tensors changed since the last call (and :meth:`check` them).
+
+        :param obs: ``(batch, obs_dim)`` observations
+        :param index: ``(batch,)`` actions
+        :param full: compare the storage and version of every tensor (at a search's root), not only the versions of
+            the first layer's weights, the elites and the normalisers (at every step)
+        :return: whether the weights were gathered (and checked)
+        """
+        if (self._full_key() == self._key) if full else (self._step_key() == self._step):
+            return False
+        self._gather()
+        self.check(obs, index)
+        return True
+
+    def check(self, obs: th.Tensor, index: th.Tensor) -> None:
+        """
+        Compare the first row's prediction with ``model.sample``; on a mismatch gather again, and if they still
+        disagree, turn the fast path off (with a warning).
+
+        :param obs: ``(batch, obs_dim)`` observations
+        :param index: ``(batch,)`` actions
+        """
+        if self._agrees(obs, index):
+            return
+        self._gather()
+        if not self._agrees(obs, index):
+            self.active = False
+            warnings.warn(
+                "DynamicsModelSimulator: the cached elite network disagrees with model.sample; searching with "
+                "model.sample from now on (slower, same results)",
+                stacklevel=4,
+            )
+
+    def _agrees(self, obs: th.Tensor, index: th.Tensor) -> bool:
+        expected = self.model.sample(obs[:1], index[:1], propagation="mean", deterministic=True)
+        next_obs, reward = self.predict(obs[:1], index[:1])
+        if reward is None:  # the model's reward_fn (of next_obs): compared through next_obs
+            reward = expected.reward
+        return th.allclose(next_obs, expected.next_obs, rtol=1e-5, atol=1e-6) and th.allclose(
+            reward, expected.reward, rtol=1e-5, atol=1e-6
+        )
+
+    def _gather(self) -> None:
+        model = self.model
+        with th.no_grad():
+            elites = model.elite_idx
+            self._weights = [layer.weight.index_select(0, elites) for layer in self._layers()]
+            self._biases = [layer.bias.index_select(0, elites) for layer in self._layers()]
+            # the normaliser applied column-wise, as model.sample does on the concatenated inputs
+            mean, std, d = model.input_normalizer.mean, model.input_normalizer.std, model.input_obs_dim
+            self._obs_mean, self._obs_std = mean[:d].clone(), std[:d].clone()
+            if self.one_hot.device != mean.device:  # the model was moved
+                self.one_hot = self.one_hot.to(mean.device)
+            self._action_rows = (self.one_hot - mean[d:]) / std[d:]
+        self._activation = model.net.activation
+        self._target_mean, self._target_std = model.target_normalizer.mean, model.target_normalizer.std
+        self._key, self._step = self._full_key(), self._step_key()
+
+    def predict(self, obs: th.Tensor, index: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        The elites' mean next observation and learned reward of ``(obs, index)``.
+
+        :param obs: ``(batch, obs_dim)`` observations
+        :param index: ``(batch,)`` actions
+        :return: next observations ``(batch, obs_dim)`` and learned rewards ``(batch,)`` (None: the model has a
+            ``reward_fn``, which the caller applies)
+        """
+        model = self.model
+        obs_in = model.obs_preprocess(obs) if model.obs_preprocess is not None else obs
+        x = th.cat([(obs_in - self._obs_mean) / self._obs_std, self._action_rows[index]], dim=-1)
+        h = x.unsqueeze(0).expand(len(self._weights[0]), -1, -1)
+        last = len(self._weights) - 1
+        for i, (weight, bias) in enumerate(zip(self._weights, self._biases, strict=True)):
+            h = th.baddbmm(bias, h, weight)  # as EnsembleLinear, with the elites' weights gathered beforehand
+            if i < last:
+                h = self._activation(h)
+        pred = h[..., : model.target_dim].mean(dim=0) * self._target_std + self._target_mean  # Normalizer.denormalize
+        if not th.isfinite(pred).all():
+            raise ModelPredictionError(
+                f"The dynamics model predicted NaN/inf for {int((~th.isfinite(pred)).any(dim=-1).sum())} of "
+                f"{pred.shape[0]} rows. Its last fit probably diverged: check the training data for extreme values, "
+                "lower the model learning rate, or refit."
+            )
+        next_obs = obs + pred[:, : model.obs_dim]
+        return next_obs, (pred[:, model.obs_dim] if model.reward_fn is None else None)
+
+
 class DynamicsModelSimulator:
     """
     A learned dynamics model for tree search: a state is an observation tensor of shape ``(1, obs_dim)`` and a step
-    is one ``model.sample`` call (e.g. :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel`), with the task's known
-    reward and termination functions where :mod:`sb3_mbrl.common.tasks` has them (else the model's predictions).
+    is one prediction of the model (what ``model.sample`` returns; e.g.
+    :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel`), with the task's known reward and termination functions
+    where :mod:`sb3_mbrl.common.tasks` has them (else the model's predictions).
 
-    Functions receive ``(obs, action, next_obs)`` with the action as a ``(1, 1)`` float tensor in the env's units, as
-    in :class:`~sb3_mbrl.common.envs.ModelEnv`. With ``propagation="mean"`` (the default) and ``deterministic=True``
-    the model is deterministic, so a tree node stands for one predicted state.
+    Functions receive ``(obs, action, next_obs)`` with the action as the model encodes it (``model.encode_action``:
+    one-hot rows for an :class:`~sb3_mbrl.common.models.EnsembleDynamicsModel` over Discrete actions, as in
+    :class:`~sb3_mbrl.common.envs.ModelEnv` and the functions of PETS and DynaDQN; a model without ``encode_action``:
+    the action as a ``(batch, 1)`` float). With ``propagation="mean"`` (the default) the model is deterministic, so a
+    tree node stands for one predicted state; note that a step of one row with ``"fixed"`` or ``"random"`` always uses
+    the first elite.
+
+    Speed: for an ``EnsembleDynamicsModel`` with ``propagation="mean"`` (single Gaussian or MSE head, no autocast), a
+    step reuses the elites' weights gathered once per model version instead of at every ``model.sample`` call (the same
+    numbers in about half the time of a one-row step on a CPU; docs/algorithms/mcts.md). :meth:`rollout` steps a batch
+    of rollouts at once, which :class:`~sb3_mbrl.common.planning.MCTS` uses with ``n_rollouts > 1``.
 
     :param model: the dynamics model (``model.sample(obs, action, propagation, deterministic, generator)``)
     :param env: the env or env id whose known functions to look up (None: use only the arguments and the model)
-    :param reward_fn: known reward ``f(obs, action, next_obs) -> (1,)``; None: the task's registered one, else the
+    :param reward_fn: known reward ``f(obs, action, next_obs) -> (batch,)``; None: the task's registered one, else the
         model's predicted reward
-    :param termination_fn: known termination ``f(obs, action, next_obs) -> (1,)`` bool; None: the task's registered
-        one, else the model's prediction
+    :param termination_fn: known termination ``f(obs, action, next_obs) -> (batch,)`` bool; None: the task's
+        registered one, else the model's prediction
     :param propagation: ``"mean"`` (the elites' mean), ``"random"`` or ``"fixed"``, passed to ``model.sample``
     :param deterministic: passed to ``model.sample`` (True: the predicted means, no aleatoric sampling)
     :param generator: torch generator for the model's sampling (stochastic settings only)
@@ -278,12 +445,91 @@ class DynamicsModelSimulator:
         self.deterministic = deterministic
         self.generator = generator
         self.device = th.device(getattr(model, "device", "cpu"))
+        self._elites = (
+            _EliteMeanNetwork(cast(EnsembleDynamicsModel, model))
+            if _EliteMeanNetwork.supports(model, propagation)
+            else None
+        )
+
+        self._indices: dict[int, th.Tensor] = {}  # action -> (1,) index tensor, for single steps
 
     def root(self, observation: Any) -> th.Tensor:
         """The observation as a ``(1, obs_dim)`` float tensor on the model's device."""
-        return th.as_tensor(np.asarray(observation, dtype=np.float32), device=self.device).reshape(1, -1)
+        state = th.as_tensor(np.asarray(observation, dtype=np.float32), device=self.device).reshape(1, -1)
+        elites = self._elites
+        if elites is not None and elites.active:
+            # once per search: the model's current tensors, and the cache checked against model.sample on this state
+            elites.find_tensors()
+            with th.inference_mode():
+                index = th.zeros(1, dtype=th.long, device=self.device)
+                if not elites.refresh(state, index, full=True) and elites.active:
+                    elites.check(state, index)
+        return state
 
-    @th.no_grad()
+    def _encode_action(self, index: th.Tensor) -> th.Tensor:
+        if self._elites is not None:
+            return self._elites.one_hot[index]
+        encode = getattr(self.model, "encode_action", None)
+        return encode(index) if callable(encode) else index[:, None].float()
+
+    def predict(self, obs: th.Tensor, index: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """
+        One imagined step of a batch of rows.
+
+        :param obs: ``(batch, obs_dim)`` observations
+        :param index: ``(batch,)`` actions, in the env's action space
+        :return: next observations ``(batch, obs_dim)``, rewards ``(batch,)`` and terminations ``(batch,)`` (bool)
+        """
+        batch = (obs.shape[0],)
+        elites = self._elites
+        if elites is not None and elites.active:
+            elites.refresh(obs, index)
+        env_action = self._encode_action(index)
+        if elites is not None and elites.active:
+            # the fast path: the elites' mean, then the reward and termination as model.sample decides them
+            next_obs, learned_reward = elites.predict(obs, index)
+            model = cast(EnsembleDynamicsModel, self.model)
+            reward_fn = self.reward_fn if self.reward_fn is not None else model.reward_fn
+            if reward_fn is not None:
+                reward = check_fn_output(reward_fn(obs, env_action, next_obs), batch, "reward_fn", "reward")
+            else:
+                assert learned_reward is not None
+                reward = learned_reward
+            if self.termination_fn is not None:
+                terminated = check_fn_output(
+                    self.termination_fn(obs, env_action, next_obs), batch, "termination_fn", "termination"
+                )
+            else:
+                terminated = self._model_termination(obs, env_action, next_obs)
+            return next_obs, reward, terminated
+        sample = self.model.sample(
+            obs, index, propagation=self.propagation, deterministic=self.deterministic, generator=self.generator
+        )
+        next_obs = sample.next_obs
+        if self.reward_fn is not None:
+            reward = check_fn_output(self.reward_fn(obs, env_action, next_obs), batch, "reward_fn", "reward")
+        else:
+            reward = sample.reward.reshape(batch)
+        if self.termination_fn is not None:
+            terminated = check_fn_output(
+                self.termination_fn(obs, env_action, next_obs), batch, "termination_fn", "termination"
+            )
+        else:
+            terminated = sample.terminated.reshape(batch)
+        return next_obs, reward, terminated
+
+    def _model_termination(self, obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        """The termination of the model (its ``termination_fn``, else its learned head, else none), as ``sample``."""
+        model = cast(EnsembleDynamicsModel, self.model)
+        batch = (obs.shape[0],)
+        if model.termination_fn is not None:
+            return check_fn_output(model.termination_fn(obs, action, next_obs), batch, "termination_fn", "termination")
+        if model.learn_termination:
+            x_norm = model.input_normalizer.normalize(model.make_inputs(obs, action))
+            return model.termination_logits(x_norm, next_obs, model.elite_idx).mean(dim=0) > 0.0
+        return th.zeros(batch, dtype=th.bool, device=obs.device)
+
+    @th.inference_mode()
     def step(self, state: th.Tensor, action: int) -> tuple[th.Tensor, float, bool]:
         """
         One imagined step.
@@ -292,23 +538,45 @@ class DynamicsModelSimulator:
         :param action: the action, in the env's action space
         :return: the predicted next observation ``(1, obs_dim)``, reward and termination
         """
-        index = th.tensor([int(action)], device=self.device)
-        env_action = index[:, None].float()
-        sample = self.model.sample(
-            state, index, propagation=self.propagation, deterministic=self.deterministic, generator=self.generator
-        )
-        next_obs = sample.next_obs
-        if self.reward_fn is not None:
-            reward = check_fn_output(self.reward_fn(state, env_action, next_obs), (1,), "reward_fn", "reward")
-        else:
-            reward = sample.reward.reshape(1)
-        if self.termination_fn is not None:
-            terminated = check_fn_output(
-                self.termination_fn(state, env_action, next_obs), (1,), "termination_fn", "termination"
-            )
-        else:
-            terminated = sample.terminated.reshape(1)
+        index = self._indices.get(int(action))
+        if index is None:
+            index = self._indices.setdefault(int(action), th.tensor([int(action)], device=self.device))
+        next_obs, reward, terminated = self.predict(state, index)
         return next_obs, float(reward[0]), bool(terminated[0])
+
+    @th.inference_mode()
+    def rollout(self, state: th.Tensor, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Several rollouts from one state, stepped together (one batched prediction per step).
+
+        A row that terminates stays where it was: its later rewards are 0 and its later flags True.
+
+        :param state: a ``(1, obs_dim)`` observation tensor
+        :param actions: ``(n, depth)`` actions in the env's action space, one row per rollout
+        :return: rewards ``(n, depth)``, terminations ``(n, depth)`` (bool) and the last observations ``(n, obs_dim)``
+        """
+        n, depth = actions.shape
+        obs = state.reshape(1, -1).expand(n, -1)
+        columns = th.as_tensor(np.asarray(actions, dtype=np.int64).T.copy(), device=self.device)  # (depth, n)
+        rewards = np.zeros((n, depth), dtype=np.float32)
+        terminated = np.ones((n, depth), dtype=bool)
+        alive = th.ones(n, dtype=th.bool, device=self.device)
+        steps: list[tuple[th.Tensor, th.Tensor]] = []
+        for t in range(depth):
+            next_obs, reward, done = self.predict(obs, columns[t])
+            alive = alive & ~done
+            steps.append((reward, alive))
+            if not alive.any():
+                break
+            obs = th.where(alive[:, None], next_obs, obs)  # a terminated row stays where it was
+        if steps:
+            reward_t, alive_t = (th.stack(column, dim=1).cpu().numpy() for column in zip(*steps, strict=True))
+            ran = reward_t.shape[1]
+            # a row collects the reward of its terminating step and nothing afterwards
+            was_alive = np.concatenate([np.ones((n, 1), dtype=bool), alive_t[:, :-1]], axis=1)
+            rewards[:, :ran] = np.where(was_alive, reward_t, 0.0)
+            terminated[:, :ran] = ~alive_t
+        return rewards, terminated, obs.cpu().numpy()
 
     def observation(self, state: th.Tensor) -> np.ndarray:
         """The observation of a state, as a numpy array of shape ``(obs_dim,)``."""
