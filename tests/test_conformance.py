@@ -32,9 +32,10 @@ class Case:
     steps: int = 300
     policy: str = "MlpPolicy"
     multi_env: bool = True  # False: n_envs > 1 must raise a clear ValueError
+    label: str = ""  # the test id when one algorithm has several cases
 
     def __repr__(self) -> str:
-        return self.algo.__name__
+        return self.label or self.algo.__name__
 
     def make(self, env=None, **overrides):
         return self.algo(self.policy, env if env is not None else self.env_id, **{**self.kwargs, **overrides})
@@ -60,6 +61,12 @@ CASES = [
         planner_kwargs=dict(population_size=20, iterations=2),
         horizon=5, n_particles=2, learning_starts=100, model_train_freq=100,
     ), policy="MPCPolicy"),
+    # Discrete actions: tree search over the learned ensemble
+    Case(PETS, "CartPole-v1", dict(
+        model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2),
+        planner="mcts", planner_kwargs=dict(n_simulations=4, rollout_depth=3, n_rollouts=1),
+        learning_starts=100, model_train_freq=100,
+    ), policy="MPCPolicy", label="PETS-mcts"),
 ]
 
 
