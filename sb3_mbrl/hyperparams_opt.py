@@ -201,6 +201,24 @@ PETS_SPACE: SearchSpace = (
 )
 
 
+#: PETS with ``planner="mcts"`` (Discrete actions): the search's simulations, rollout depth and rollouts per leaf,
+#: its discount, and the model. Used instead of :data:`PETS_SPACE` when the YAML entry (or ``--hyperparams``) plans
+#: with ``mcts`` (:data:`TREE_SEARCH`).
+PETS_MCTS_SPACE: SearchSpace = (
+    ("n_simulations", ("planner_kwargs",), _categorical("n_simulations", [8, 16, 32, 64])),
+    ("rollout_depth", ("planner_kwargs",), _categorical("rollout_depth", [5, 10, 20])),
+    ("n_rollouts", ("planner_kwargs",), _categorical("n_rollouts", [1, 2, 4])),
+    ("search_gamma", ("planner_kwargs",), _categorical("search_gamma", [0.9, 0.97, 0.99, 1.0])),
+    ("n_members", ("model_kwargs",), _categorical("n_members", [3, 5])),
+    ("model_arch", ("model_kwargs",), _categorical("model_arch", ["small", "medium"])),
+    ("model_max_epochs", ("model_fit_kwargs",), _categorical("model_max_epochs", [10, 25, 50])),
+)
+
+#: Set by ``sb3-mbrl train --optimize`` when the PETS entry plans with ``planner: mcts``: the sampler then draws
+#: :data:`PETS_MCTS_SPACE` (a trajectory planner cannot act in a Discrete action space).
+TREE_SEARCH: set[str] = set()
+
+
 def convert_pets_params(params: dict[str, Any]) -> dict[str, Any]:
     """
     Optuna params of :func:`sample_pets_params` to PETS arguments.
@@ -209,9 +227,21 @@ def convert_pets_params(params: dict[str, Any]) -> dict[str, Any]:
     :return: constructor arguments
     """
     hyperparams = _convert_common(params)
-    # PETS keeps its model's default elites (5, valid for every sampled size): only MBPO-style samplers derive them
-    hyperparams.get("model_kwargs", {}).pop("n_elites", None)
-    planner_kwargs = {key: hyperparams.pop(key) for key in ("population_size", "iterations") if key in hyperparams}
+    tree: dict[str, Any] = {
+        key: hyperparams.pop(key) for key in ("n_simulations", "rollout_depth", "n_rollouts") if key in hyperparams
+    }
+    if not tree:
+        # the trajectory planners keep the model's default elites (5, valid for every size PETS_SPACE samples); the
+        # tree search samples smaller ensembles and keeps the derived elites (5 of 7 in proportion)
+        hyperparams.get("model_kwargs", {}).pop("n_elites", None)
+    planner_kwargs: dict[str, Any] = {
+        key: hyperparams.pop(key) for key in ("population_size", "iterations") if key in hyperparams
+    }
+    if "search_gamma" in hyperparams:
+        tree["gamma"] = hyperparams.pop("search_gamma")
+    if tree:
+        hyperparams["planner"] = "mcts"
+        planner_kwargs.update(tree)
     if planner_kwargs:
         hyperparams["planner_kwargs"] = planner_kwargs
     return hyperparams
@@ -219,7 +249,8 @@ def convert_pets_params(params: dict[str, Any]) -> dict[str, Any]:
 
 def sample_pets_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
-    Optuna sampler for PETS (:data:`PETS_SPACE`), with rl-zoo3's sampler signature.
+    Optuna sampler for PETS (:data:`PETS_SPACE`; :data:`PETS_MCTS_SPACE` when the entry plans with ``mcts``), with
+    rl-zoo3's sampler signature.
 
     :param trial: the Optuna trial
     :param n_actions: number of actions of the env (unused)
@@ -227,7 +258,7 @@ def sample_pets_params(trial: Any, n_actions: int, n_envs: int, additional_args:
     :param additional_args: rl-zoo3's extra arguments (unused)
     :return: constructor arguments
     """
-    return _sample(PETS_SPACE, trial, convert_pets_params)
+    return _sample(PETS_MCTS_SPACE if "pets" in TREE_SEARCH else PETS_SPACE, trial, convert_pets_params)
 
 
 def _kappa(trial: Any, raw: dict[str, Any]) -> float | None:

@@ -46,7 +46,7 @@ from unittest import mock
 
 import yaml
 
-from sb3_mbrl.hyperparams_opt import PINNED_HYPERPARAMS
+from sb3_mbrl.hyperparams_opt import PINNED_HYPERPARAMS, TREE_SEARCH
 from sb3_mbrl.zoo_registry import ZOO_BY_NAME, available_algorithms, register
 
 N_EVALUATIONS = 20
@@ -326,8 +326,16 @@ def train(argv: Sequence[str]) -> None:
     _check_yaml_entry(opts.conf_file or _rl_zoo_config(opts.algo or "mbpo"), opts.env, opts.algo or "mbpo")
     optimizing = opts.optimize
     PINNED_HYPERPARAMS.clear()
+    TREE_SEARCH.clear()
     if optimizing:
         PINNED_HYPERPARAMS.update(item.split(":", 1)[0] for item in opts.hyperparams)
+        algo = opts.algo or "mbpo"
+        entry_config = opts.conf_file or _rl_zoo_config(algo)
+        entry = _yaml_entry(entry_config, opts.env) if entry_config is not None and opts.env else None
+        planner = next((item.split(":", 1)[1].strip("'\"") for item in opts.hyperparams
+                        if item.startswith("planner:")), (entry or {}).get("planner"))
+        if planner == "mcts":
+            TREE_SEARCH.add(algo)
         if PINNED_HYPERPARAMS:
             print(f"sb3-mbrl: not tuned (fixed with --hyperparams): {', '.join(sorted(PINNED_HYPERPARAMS))}")
     if optimizing and importlib.util.find_spec("pandas") is None:

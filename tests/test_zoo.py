@@ -236,6 +236,27 @@ def test_dyna_q_sampler_draws_only_valid_settings():
     assert (True, None) in seen and (False, "prioritized") in seen and (False, "uniform") in seen
 
 
+def test_pets_tree_search_entry_tunes_the_search(monkeypatch):
+    """A PETS entry that plans with mcts (Discrete actions) is tuned over the search's settings, not CEM's."""
+    from sb3_mbrl import PETS
+
+    seen = []
+    monkeypatch.setattr(zoo, "_run_rl_zoo", lambda *args: seen.append(set(hyperparams_opt.TREE_SEARCH)))
+    zoo.train(["--algo", "pets", "--env", "CartPole-v1", "--optimize", "--n-trials", "1"])
+    zoo.train(["--algo", "pets", "--env", "Pendulum-v1", "--optimize", "--n-trials", "1"])
+    assert seen == [{"pets"}, set()]
+    monkeypatch.setattr(hyperparams_opt, "TREE_SEARCH", {"pets"})
+    zoo_algo = zoo_registry.ZOO_BY_NAME["pets"]
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    for _ in range(3):
+        trial = study.ask()
+        sampled = zoo_algo.sampler(trial, 2, 1, {"using_her_replay_buffer": False, "her_kwargs": {}})
+        assert sampled["planner"] == "mcts" and {"n_simulations", "rollout_depth", "gamma"} <= set(sampled["planner_kwargs"])
+        assert zoo_algo.converter(trial.params) == sampled
+        PETS("MPCPolicy", "CartPole-v1", learning_starts=50, **sampled)  # a valid configuration
+        study.tell(trial, 0.0)
+
+
 def test_enjoy_without_requests_names_the_fix(monkeypatch):
     """rl-zoo3's enjoy imports requests without depending on it: one line naming the fix, not a traceback."""
     for module in ("rl_zoo3.enjoy", "rl_zoo3.load_from_hub"):
