@@ -69,6 +69,34 @@ def flatten_replay_buffer(buffer: ReplayBuffer, copy: bool = False) -> dict[str,
     }
 
 
+def replay_buffer_successors(buffer: ReplayBuffer) -> np.ndarray:
+    """
+    The episode structure of the rows of :func:`flatten_replay_buffer`, as the ``successors`` of
+    :func:`~sb3_mbrl.common.models.fit_dynamics_model` (its multi-step loss): the row of the next transition of the
+    same env and episode, -1 where there is none.
+
+    Slot ``i`` of env ``e`` continues in slot ``i + 1`` (slot 0 after the last slot of a full buffer) of the same env,
+    unless it is done (a termination or a time limit: SB3 stores both in ``dones``), it is the newest slot (the next
+    one holds the oldest transition, or nothing yet) or the next slot is left out of the rows (``optimize_memory_usage``).
+
+    :param buffer: a ``ReplayBuffer`` or ``DictReplayBuffer``
+    :return: ``(n_rows,)`` int64 row indices into the arrays of :func:`flatten_replay_buffer`, -1 at episode ends
+    """
+    upper = buffer.buffer_size if buffer.full else buffer.pos
+    slots = np.arange(upper)
+    if bool(getattr(buffer, "optimize_memory_usage", False)) and buffer.full:
+        slots = slots[slots != buffer.pos]  # as flatten_replay_buffer: that slot's observation was overwritten
+    row_of_slot = np.full(buffer.buffer_size, -1, dtype=np.int64)
+    row_of_slot[slots] = np.arange(len(slots))
+    next_slot = (slots + 1) % buffer.buffer_size
+    # the slot after the newest one (pos - 1) holds the oldest transition (full buffer) or has not been written yet
+    next_row = np.where(next_slot != buffer.pos, row_of_slot[next_slot], -1)
+    n_envs = buffer.n_envs
+    succ = next_row[:, None] * n_envs + np.arange(n_envs)[None, :]
+    succ = np.where((next_row[:, None] >= 0) & (buffer.dones[slots] < 0.5), succ, -1)
+    return succ.reshape(-1).astype(np.int64)
+
+
 @dataclass
 class ImaginationStats:
     """
@@ -276,6 +304,11 @@ class ModelAugmentedReplayBuffer(ReplayBuffer):
         ``rewards``, ``terminations`` (dones that are not time-limit truncations).
         """
         return flatten_replay_buffer(self)
+
+    def real_successors(self) -> np.ndarray:
+        """The episode structure of :meth:`real_transitions`' rows (:func:`replay_buffer_successors`): the row of each
+        row's next transition in its episode, -1 where there is none."""
+        return replay_buffer_successors(self)
 
     def sample_real_obs(self, n: int) -> np.ndarray:
         """``n`` raw observations drawn uniformly from the real buffer (start states of imagined rollouts)."""

@@ -83,7 +83,9 @@ class ModelLearningCallback(BaseCallback):
     :param model_train_freq: env steps between fits
     :param learning_starts: env steps before the first fit (None: the algorithm's ``learning_starts``)
     :param fit_kwargs: keyword arguments of :func:`~sb3_mbrl.common.models.fit_dynamics_model`
-        (``batch_size``, ``max_epochs``, ``patience``, ``max_time_s``, ``holdout_ratio``, ...)
+        (``batch_size``, ``max_epochs``, ``patience``, ``max_time_s``, ``holdout_ratio``, ...); with ``multi_step > 1``
+        the callback passes the buffer's episode structure as ``successors``
+        (:meth:`~sb3_mbrl.common.buffers.ModelAugmentedReplayBuffer.real_successors`)
     :param max_fit_transitions: fit on at most this many of the most recent real transitions (None: all)
     :param verbose: verbosity level
     """
@@ -127,8 +129,15 @@ class ModelLearningCallback(BaseCallback):
         if last_fit is not None and algo.num_timesteps - last_fit < self.model_train_freq:
             return
         data = buffer.real_transitions()
+        fit_kwargs = dict(self.fit_kwargs)
+        if fit_kwargs.get("multi_step", 1) > 1:  # the multi-step loss follows the episodes through the buffer
+            fit_kwargs["successors"] = buffer.real_successors()
         if self.max_fit_transitions is not None and len(data["obs"]) > self.max_fit_transitions:
+            offset = len(data["obs"]) - self.max_fit_transitions
             data = {k: v[-self.max_fit_transitions :] for k, v in data.items()}
+            if "successors" in fit_kwargs:  # rows renumbered from the kept ones; a successor cut off ends the episode
+                succ = fit_kwargs["successors"][offset:] - offset
+                fit_kwargs["successors"] = np.where(succ >= 0, succ, -1)
         actions = data["actions"]
         if isinstance(algo.action_space, spaces.Discrete):
             actions = actions.reshape(-1).astype(np.int64)
@@ -136,7 +145,7 @@ class ModelLearningCallback(BaseCallback):
         metrics = fit_or_keep_last(
             dynamics_model, state, algo.num_timesteps, data["obs"], actions, data["next_obs"], data["rewards"],
             data["terminations"] if dynamics_model.learn_termination else None,
-            logger=self.logger, owner=type(self).__name__, **self.fit_kwargs,
+            logger=self.logger, owner=type(self).__name__, **fit_kwargs,
         )
         if metrics is None:
             return

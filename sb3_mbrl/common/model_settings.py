@@ -17,10 +17,16 @@ from collections.abc import Mapping
 from typing import Any
 
 from sb3_mbrl.common.models.dynamics import EnsembleDynamicsModel
-from sb3_mbrl.common.models.trainer import fit_dynamics_model
+from sb3_mbrl.common.models.trainer import check_multi_step, fit_dynamics_model
 
-# the data, the logger and the generator are the caller's: not settings
-_FIT_DATA_ARGS = ("model", "obs", "actions", "next_obs", "rewards", "terminations", "logger", "generator")
+# the data (with its episode structure), the logger and the generator are the caller's: not settings
+_FIT_DATA_ARGS = (
+    "model", "obs", "actions", "next_obs", "rewards", "terminations", "logger", "generator", "successors",
+)
+_FIT_SIGNATURE_DEFAULTS: dict[str, Any] = {
+    name: p.default for name, p in inspect.signature(fit_dynamics_model).parameters.items()
+    if p.default is not inspect.Parameter.empty
+}
 
 MODEL_KWARGS_KEYS: tuple[str, ...] = tuple(
     name for name in inspect.signature(EnsembleDynamicsModel.__init__).parameters if name != "self"
@@ -114,7 +120,15 @@ def resolve_model_fit_kwargs(
     """
     reserved = {key: "the algorithm passes it" for key in _FIT_DATA_ARGS}
     _check_keys(owner, "model_fit_kwargs", model_fit_kwargs or {}, MODEL_FIT_KWARGS_KEYS, reserved)
-    return {**defaults, **(model_fit_kwargs or {})}
+    merged = {**defaults, **(model_fit_kwargs or {})}
+    try:  # refused here, at construction, rather than at the first fit
+        check_multi_step(
+            merged.get("multi_step", _FIT_SIGNATURE_DEFAULTS["multi_step"]),
+            merged.get("multi_step_discount", _FIT_SIGNATURE_DEFAULTS["multi_step_discount"]),
+        )
+    except ValueError as err:
+        raise ValueError(f"{owner}: model_fit_kwargs {err}") from None
+    return merged
 
 
 # keys of model_kwargs that the off-policy algorithms (MBPO, DynaDQN) set themselves

@@ -17,7 +17,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.utils import safe_mean
 
 from sb3_mbrl.common import tasks
-from sb3_mbrl.common.buffers import flatten_replay_buffer
+from sb3_mbrl.common.buffers import flatten_replay_buffer, replay_buffer_successors
 from sb3_mbrl.common.model_settings import MODEL_SIGNATURE_DEFAULTS, resolve_model_fit_kwargs, resolve_model_kwargs
 from sb3_mbrl.common.model_state import ModelBasedState, fit_or_keep_last
 from sb3_mbrl.common.models import EnsembleDynamicsModel
@@ -440,6 +440,9 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
             logger=self.logger,
             owner="PETS",
             generator=self._fit_generator,
+            # the episode structure for a multi-step loss (ignored by the one-step default)
+            successors=replay_buffer_successors(self.replay_buffer)
+            if int(self.model_fit_kwargs.get("multi_step", 1)) > 1 else None,
             **self.model_fit_kwargs,
         )
         self._steps_since_fit = 0

@@ -8,7 +8,7 @@ from sb3_mbrl.common.models.dynamics import (
 )
 from sb3_mbrl.common.models.ensemble import EnsembleLinear, EnsembleMLP
 from sb3_mbrl.common.models.normalizer import Normalizer
-from sb3_mbrl.common.models.trainer import ModelFitError, fit_dynamics_model
+from sb3_mbrl.common.models.trainer import ModelFitError, fit_dynamics_model, successors_from_dones
 
 __all__ = [
     "PROPAGATIONS",
@@ -20,4 +20,5 @@ __all__ = [
     "ModelSample",
     "Normalizer",
     "fit_dynamics_model",
+    "successors_from_dones",
 ]

@@ -444,11 +444,23 @@ class EnsembleDynamicsModel(nn.Module):
         :return: the total loss (summed over members, bound regulariser included; the layers' weight decay is not
             in it: ``self.optimizer`` applies it) and the per-member data loss ``(n_members,)``
         """
+        total, per_member, _ = self._loss(x_norm, y_norm, terminated)
+        return total, per_member
+
+    def _loss(
+        self, x_norm: th.Tensor, y_norm: th.Tensor, terminated: th.Tensor | None = None, return_mean: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        """:meth:`loss`, and with ``return_mean`` also the predicted mean ``(n_members, batch, target_dim)`` (of the
+        mixture with a mixture head), with its gradient, from which the multi-step loss of the fit rolls on."""
+        mean: th.Tensor | None = None
         if self.n_components > 1:
             # the mixture's NLL per target dimension (logsumexp over the components), in the units of the single
             # Gaussian's loss below: 2 * NLL - log(2 pi) is that loss for K = 1, so logvar_bound_coef weighs the same
-            nll = self._mixture_nll(*self.mixture_params(x_norm), y_norm)
+            params = self.mixture_params(x_norm)
+            nll = self._mixture_nll(*params, y_norm)
             per_member = (2.0 * nll - _LOG_2PI).mean(dim=1)
+            if return_mean:
+                mean = self._mixture_moments(*params)[0]
         else:
             mean, logvar = self(x_norm)
             if logvar is not None:  # the Gaussian head
@@ -463,7 +475,7 @@ class EnsembleDynamicsModel(nn.Module):
         total = per_member.sum()  # the weight decay is applied by the optimiser (see __init__)
         if self.probabilistic:
             total = total + self.logvar_bound_coef * (self.max_logvar.sum() - self.min_logvar.sum())
-        return total, per_member.detach()
+        return total, per_member.detach(), mean
 
     # ------------------------------------------------------------------ prediction
 
@@ -685,10 +697,14 @@ class EnsembleDynamicsModel(nn.Module):
         refit_normalizers: bool = True,
         logger: Logger | None = None,
         generator: th.Generator | None = None,
+        successors: th.Tensor | np.ndarray | None = None,
+        multi_step: int = 1,
+        multi_step_discount: float = 0.5,
     ) -> dict[str, float]:
         """
         Fit the model on transitions (warm-starting from its current weights): every argument is that of
-        :func:`sb3_mbrl.common.models.trainer.fit_dynamics_model`, which documents them.
+        :func:`sb3_mbrl.common.models.trainer.fit_dynamics_model`, which documents them (``multi_step=K``: a
+        ``K``-step open-loop training loss along the episodes, weighted ``multi_step_discount ** j`` per step).
 
         :return: the fit's metrics (``holdout_mse``, ``epochs``, ``train_steps``, ...)
         """
@@ -697,6 +713,7 @@ class EnsembleDynamicsModel(nn.Module):
             max_holdout=max_holdout, max_epochs=max_epochs, max_steps=max_steps, min_steps=min_steps,
             patience=patience, improvement_threshold=improvement_threshold, max_time_s=max_time_s,
             bootstrap=bootstrap, refit_normalizers=refit_normalizers, logger=logger, generator=generator,
+            successors=successors, multi_step=multi_step, multi_step_discount=multi_step_discount,
         )
 
     @th.no_grad()

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import copy
 import time
-from typing import TYPE_CHECKING
+import warnings
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -31,6 +32,150 @@ def _check_finite(name: str, x: th.Tensor) -> None:
         )
 
 
+def check_multi_step(multi_step: Any, multi_step_discount: Any) -> None:
+    """
+    Check the multi-step loss settings of :func:`fit_dynamics_model`, with one line that names the valid values.
+
+    :param multi_step: the number ``K`` of open-loop steps of the loss (an integer >= 1)
+    :param multi_step_discount: the weight ``rho`` of step ``j`` is ``rho ** j`` (a number in ``(0, 1]``)
+    """
+    if isinstance(multi_step, bool) or not isinstance(multi_step, (int, np.integer)) or multi_step < 1:
+        raise ValueError(f"multi_step must be an integer >= 1 (1: the one-step loss), got {multi_step!r}")
+    if (
+        isinstance(multi_step_discount, bool)
+        or not isinstance(multi_step_discount, (int, float, np.integer, np.floating))
+        or not 0.0 < float(multi_step_discount) <= 1.0
+    ):
+        raise ValueError(
+            f"multi_step_discount must be a number in (0, 1] (the weight of open-loop step j is "
+            f"multi_step_discount ** j), got {multi_step_discount!r}"
+        )
+
+
+def successors_from_dones(dones: np.ndarray | th.Tensor, n_envs: int = 1) -> np.ndarray:
+    """
+    The ``successors`` of :func:`fit_dynamics_model` for a flat dataset whose rows follow each other in time: row ``i``
+    continues in row ``i + n_envs`` unless ``dones[i]`` (the episode ended there: a termination or a time limit) or
+    that row does not exist.
+
+    :param dones: ``(n,)`` episode ends (terminations and truncations), in row order
+    :param n_envs: rows of several envs interleaved step by step (SB3's flattened replay buffers: row
+        ``t * n_envs + e`` is step ``t`` of env ``e``); 1: one stream of rows
+    :return: ``(n,)`` int64 row index of each row's next step in its episode, -1 where there is none
+    """
+    dones = np.asarray(dones.cpu() if isinstance(dones, th.Tensor) else dones).reshape(-1)
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+    n = len(dones)
+    succ = np.arange(n, dtype=np.int64) + n_envs
+    succ[(succ >= n) | (dones > 0.5)] = -1
+    return succ
+
+
+def _successor_rows(
+    model: EnsembleDynamicsModel,
+    successors: th.Tensor | np.ndarray | None,
+    obs_raw: th.Tensor,
+    next_raw: th.Tensor,
+    term: th.Tensor | None,
+) -> th.Tensor:
+    """The checked ``successors`` on the model's device, or, where None, those of the rows that continue each other:
+    row ``i + 1`` continues row ``i`` when ``obs[i + 1] == next_obs[i]`` exactly and row ``i`` did not terminate."""
+    n = obs_raw.shape[0]
+    if successors is None:
+        cont = (next_raw[:-1] == obs_raw[1:]).all(dim=1)
+        if term is not None:
+            cont &= term[:-1] < 0.5
+        succ = th.full((n,), -1, dtype=th.long, device=obs_raw.device)
+        succ[:-1] = th.where(cont, th.arange(1, n, device=obs_raw.device), succ[:-1])
+        return succ
+    succ = model._as_tensor(successors, "successors")
+    if succ.shape != (n,) or th.is_floating_point(succ) or succ.dtype == th.bool:
+        raise ValueError(
+            f"successors must be ({n},) integer row indices (-1: the episode ends at that row), got "
+            f"{tuple(succ.shape)} {succ.dtype}"
+        )
+    succ = succ.long()
+    if n > 0 and (int(succ.min()) < -1 or int(succ.max()) >= n):
+        raise ValueError(f"successors must be row indices in [0, {n}) or -1, got values in "
+                         f"[{int(succ.min())}, {int(succ.max())}]")
+    if bool((succ == th.arange(n, device=succ.device)).any()):
+        raise ValueError("successors must not point a row to itself")
+    return succ
+
+
+def _windows(successors: th.Tensor, train_idx: th.Tensor, n: int, multi_step: int) -> th.Tensor:
+    """
+    ``(n_train, multi_step)`` rows of the training split (indices into it) of the open-loop window that starts at each
+    training row: column ``j`` is the row of step ``j`` (column 0: the row itself), -1 from the first step whose row
+    is missing (the episode ended, or the row is held out).
+    """
+    device = train_idx.device
+    local = th.full((n,), -1, dtype=th.long, device=device)
+    local[train_idx] = th.arange(train_idx.shape[0], device=device)
+    successors = successors.to(device)
+    cur = train_idx.clone()  # the global row of the current step (-1: the window has ended)
+    cols = [th.arange(train_idx.shape[0], device=device)]
+    for _ in range(1, multi_step):
+        nxt = th.where(cur >= 0, successors[cur.clamp_min(0)], -1)
+        loc = th.where(nxt >= 0, local[nxt.clamp_min(0)], -1)
+        cur = th.where(loc >= 0, nxt, -1)
+        cols.append(loc)
+    return th.stack(cols, dim=1)
+
+
+def _open_loop_loss(
+    model: EnsembleDynamicsModel,
+    idx: th.Tensor,
+    mean0: th.Tensor,
+    windows: th.Tensor,
+    x_train: th.Tensor,
+    y_train: th.Tensor,
+    obs_train: th.Tensor,
+    next_train: th.Tensor,
+    discount: float,
+) -> th.Tensor:
+    """
+    The open-loop steps ``j = 1 .. K-1`` of the multi-step loss of a batch, summed over members: each member rolls its
+    own mean prediction (``mean0`` at step 0) forward with the recorded actions, and step ``j`` adds
+    ``discount ** j`` times the mean over the batch's rows (0 for rows whose window ended before ``j``) of the squared
+    error of its predicted target, where the state part of the target is the real state ``j + 1`` steps after the
+    row minus the model's ``j``-step prediction (normalised like the one-step targets). A probabilistic head weighs
+    each dimension by its predicted precision at that step, held fixed (no gradient), as the one-step NLL weighs the
+    mean's error; the MSE head weighs all by 1.
+    """
+    obs_dim, in_obs = model.obs_dim, model.input_obs_dim
+    t_mean, t_std = model.target_normalizer.mean[:obs_dim], model.target_normalizer.std[:obs_dim]
+    i_mean, i_std = model.input_normalizer.mean[:in_obs], model.input_normalizer.std[:in_obs]
+    batch = idx.shape[1]
+    pred_obs = obs_train[idx]  # (n_members, b, obs_dim)
+    mean = mean0
+    total = mean0.new_zeros(())
+    for j in range(1, windows.shape[1]):
+        rows = windows[idx, j]  # (n_members, b)
+        valid = rows >= 0
+        if not bool(valid.any()):
+            break
+        safe = rows.clamp_min(0)
+        pred_obs = pred_obs + mean[..., :obs_dim] * t_std + t_mean
+        # rows whose window has ended go on from a real state (no gradient): their error is masked out, and a
+        # prediction left to run freely could overflow into the masked values' gradients
+        pred_obs = th.where(valid[..., None], pred_obs, obs_train[safe])
+        obs_in = pred_obs
+        if model.obs_preprocess is not None:
+            obs_in = model.obs_preprocess(pred_obs.reshape(-1, obs_dim)).reshape(*pred_obs.shape[:2], in_obs)
+        x_j = th.cat([(obs_in - i_mean) / i_std, x_train[safe, in_obs:]], dim=-1)
+        mean, logvar = model(x_j)
+        y_obs = (next_train[safe] - pred_obs - t_mean) / t_std
+        y_j = th.cat([y_obs, y_train[safe, obs_dim:]], dim=-1)
+        sq = (mean - y_j) ** 2
+        if logvar is not None:
+            sq = sq * th.exp(-logvar).detach()
+        per_row = th.where(valid, sq.mean(dim=-1), 0.0)
+        total = total + discount**j * per_row.sum() / batch
+    return total
+
+
 def fit_dynamics_model(
     model: EnsembleDynamicsModel,
     obs: th.Tensor | np.ndarray,
@@ -51,6 +196,9 @@ def fit_dynamics_model(
     refit_normalizers: bool = True,
     logger: Logger | None = None,
     generator: th.Generator | None = None,
+    successors: th.Tensor | np.ndarray | None = None,
+    multi_step: int = 1,
+    multi_step_discount: float = 0.5,
 ) -> dict[str, float]:
     """
     Fit the ensemble on transitions (warm-starting from its current weights).
@@ -64,6 +212,24 @@ def fit_dynamics_model(
     tell a member that found the modes of a multimodal transition from one that did not, so early stopping and elite
     selection watch each member's holdout NLL (nats per target dimension, normalised units) instead; an NLL can be
     negative, so progress there is an improvement by ``improvement_threshold * max(|best|, 1)``.
+
+    With ``multi_step=K > 1`` the training loss of a row adds ``K - 1`` open-loop steps to the one-step loss
+    ``loss_0`` (the head's usual NLL or MSE): ``sum_{j<K} rho^j loss_j`` with ``rho = multi_step_discount``, as
+    TD-MPC's latent-consistency loss (https://arxiv.org/abs/2203.04955) and the weighted multi-step MSE of Benechehab
+    et al. 2024 (https://arxiv.org/abs/2402.03146). Each member rolls its own mean prediction forward from the row's
+    real state with the recorded actions of the next rows of its episode (``successors``); a predicted state enters
+    the network normalised (and ``obs_preprocess``-ed) as a real one, and the gradient flows through the whole window.
+    ``loss_j`` is the squared error of the predicted target at step ``j``: its state part is the real state ``j + 1``
+    steps after the row minus the model's ``j``-step prediction, normalised as the one-step targets, its reward part
+    the real reward of that step. A probabilistic head weighs each dimension by its predicted precision at that step,
+    held fixed (the Gaussian NLL of the step with a variance that does not learn from the compounding error); the MSE
+    head weighs them by 1. A mixture head rolls and scores its mixture mean (the moments
+    :meth:`~sb3_mbrl.common.models.EnsembleDynamicsModel.forward` returns, what ``propagation="mean"`` predicts, smooth
+    in the weights; the most likely component's mean would make the loss jump where the argmax changes). Windows stop
+    at the end of an episode (a termination or a time limit) and at a holdout row, whose transition stays unseen by
+    the fit; a row whose window is shorter contributes its valid steps only. Early stopping, the best weights kept
+    and the elites still use the one-step holdout score above (held-out rows are scattered, so the holdout has few
+    multi-step windows of its own). A gradient step costs about ``K`` forward and backward passes.
 
     :param model: the model to fit (its ``optimizer`` is used)
     :param obs: ``(n, obs_dim)`` observations
@@ -93,8 +259,20 @@ def fit_dynamics_model(
         dimension in normalised target units), ``model/epochs``, ``model/train_steps``, ``model/fit_time``,
         ``model/n_transitions``
     :param generator: torch generator (CPU) for reproducible splits, resampling and shuffles
-    :return: the same metrics as a dict
+    :param successors: ``(n,)`` row index of the next transition of each row's episode (the row whose observation
+        is this row's ``next_obs``), -1 where the episode ends at the row (termination or time limit) or the data
+        has no next step; used with ``multi_step > 1`` only. :func:`successors_from_dones` builds it from done flags,
+        :func:`~sb3_mbrl.common.buffers.replay_buffer_successors` from an SB3 replay buffer. None: row ``i + 1``
+        continues row ``i`` where ``obs[i + 1] == next_obs[i]`` exactly and row ``i`` is not a termination (a flat
+        dataset in time order, one env; the fit warns when fewer than half of the rows continue)
+    :param multi_step: number ``K`` of open-loop steps of the training loss (1: the one-step loss, unchanged)
+    :param multi_step_discount: weight ``rho`` in ``(0, 1]`` of the open-loop steps: step ``j`` has weight
+        ``rho ** j`` (TD-MPC: 0.5)
+    :return: the same metrics as a dict; with ``multi_step > 1`` also ``window_steps``, the mean number of steps of
+        the training windows (at most ``multi_step``); ``train_loss`` is then the multi-step loss
     """
+    check_multi_step(multi_step, multi_step_discount)
+    multi_step = int(multi_step)
     start = time.perf_counter()
     device = model.device
     x = model.make_inputs(obs, actions)
@@ -111,6 +289,12 @@ def fit_dynamics_model(
     n = x.shape[0]
     if n < 2:
         raise ValueError(f"Need at least 2 transitions to fit the model, got {n}")
+    if multi_step > 1:
+        obs_raw, next_raw = model.encode_obs(obs), model.encode_obs(next_obs)
+        term_rows = None
+        if terminations is not None:
+            term_rows = model._as_tensor(terminations, "terminations").float().reshape(-1)
+        succ = _successor_rows(model, successors, obs_raw, next_raw, term_rows)
 
     # Snapshot to restore everything (weights, normalisers, elites and the optimiser's moments) if the fit diverges.
     initial_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
@@ -129,6 +313,19 @@ def fit_dynamics_model(
     t_train = term[train_idx] if term is not None else None
     n_train = x_train.shape[0]
     n_members = model.n_members
+    window_steps = None
+    if multi_step > 1:
+        windows = _windows(succ, train_idx, n, multi_step)
+        obs_train, next_train = obs_raw[train_idx], next_raw[train_idx]
+        window_steps = (windows >= 0).sum(dim=1).float().mean().item()
+        continued = (windows[:, 1] >= 0).float().mean().item()
+        if continued < 0.5:
+            warnings.warn(
+                f"multi_step={multi_step}: only {continued:.0%} of the training rows have a next step in their "
+                "episode, so the loss is mostly the one-step loss; pass successors= (successors_from_dones(dones, "
+                "n_envs), replay_buffer_successors(buffer)) for rows that are not one stream in time order",
+                stacklevel=2,
+            )
 
     if bootstrap:
         members_idx = th.randint(n_train, (n_members, n_train), generator=generator).to(device)
@@ -203,7 +400,14 @@ def fit_dynamics_model(
             idx = shuffled[:, i : i + batch_size]  # (n_members, b)
             xb, yb = x_train[idx], y_train[idx]
             tb = t_train[idx] if t_train is not None else None
-            total, _ = model.loss(xb, yb, tb)
+            if multi_step > 1:
+                total, _, mean0 = model._loss(xb, yb, tb, return_mean=True)
+                assert mean0 is not None
+                total = total + _open_loop_loss(
+                    model, idx, mean0, windows, x_train, y_train, obs_train, next_train, float(multi_step_discount)
+                )
+            else:
+                total, _ = model.loss(xb, yb, tb)
             if not th.isfinite(total):
                 model.load_state_dict(initial_state)
                 model.optimizer.load_state_dict(initial_optimizer_state)
@@ -263,6 +467,8 @@ def fit_dynamics_model(
     }
     if final_nll is not None:
         metrics["holdout_nll"] = final_nll[model.elite_idx].mean().item()
+    if window_steps is not None:
+        metrics["window_steps"] = window_steps
     if logger is not None:
         for key, value in metrics.items():
             logger.record(f"model/{key}", value)
