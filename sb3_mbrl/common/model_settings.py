@@ -17,7 +17,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from sb3_mbrl.common.models.dynamics import EnsembleDynamicsModel
-from sb3_mbrl.common.models.trainer import check_multi_step, fit_dynamics_model
+from sb3_mbrl.common.models.trainer import check_multi_step, check_recency_half_life, fit_dynamics_model
 
 # the data (with its episode structure), the logger and the generator are the caller's: not settings
 _FIT_DATA_ARGS = (
@@ -126,6 +126,7 @@ def resolve_model_fit_kwargs(
             merged.get("multi_step", _FIT_SIGNATURE_DEFAULTS["multi_step"]),
             merged.get("multi_step_discount", _FIT_SIGNATURE_DEFAULTS["multi_step_discount"]),
         )
+        check_recency_half_life(merged.get("recency_half_life", _FIT_SIGNATURE_DEFAULTS["recency_half_life"]))
     except ValueError as err:
         raise ValueError(f"{owner}: model_fit_kwargs {err}") from None
     return merged

@@ -700,11 +700,14 @@ class EnsembleDynamicsModel(nn.Module):
         successors: th.Tensor | np.ndarray | None = None,
         multi_step: int = 1,
         multi_step_discount: float = 0.5,
+        recency_half_life: float | None = None,
     ) -> dict[str, float]:
         """
         Fit the model on transitions (warm-starting from its current weights): every argument is that of
         :func:`sb3_mbrl.common.models.trainer.fit_dynamics_model`, which documents them (``multi_step=K``: a
-        ``K``-step open-loop training loss along the episodes, weighted ``multi_step_discount ** j`` per step).
+        ``K``-step open-loop training loss along the episodes, weighted ``multi_step_discount ** j`` per step;
+        ``recency_half_life=H``: rows weighted ``0.5 ** (age / H)``, age in rows from the newest, for non-stationary
+        dynamics).
 
         :return: the fit's metrics (``holdout_mse``, ``epochs``, ``train_steps``, ...)
         """
@@ -714,6 +717,7 @@ class EnsembleDynamicsModel(nn.Module):
             patience=patience, improvement_threshold=improvement_threshold, max_time_s=max_time_s,
             bootstrap=bootstrap, refit_normalizers=refit_normalizers, logger=logger, generator=generator,
             successors=successors, multi_step=multi_step, multi_step_discount=multi_step_discount,
+            recency_half_life=recency_half_life,
         )
 
     @th.no_grad()

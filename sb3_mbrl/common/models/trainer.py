@@ -52,6 +52,57 @@ def check_multi_step(multi_step: Any, multi_step_discount: Any) -> None:
         )
 
 
+def check_recency_half_life(recency_half_life: Any) -> None:
+    """
+    Check the ``recency_half_life`` of :func:`fit_dynamics_model`, with one line that names the valid values.
+
+    :param recency_half_life: None (all rows weigh the same) or a number of rows ``> 0``
+    """
+    if recency_half_life is None:
+        return
+    if (
+        isinstance(recency_half_life, bool)
+        or not isinstance(recency_half_life, (int, float, np.integer, np.floating))
+        or not np.isfinite(float(recency_half_life))
+        or float(recency_half_life) <= 0.0
+    ):
+        raise ValueError(
+            "recency_half_life must be None (all rows weigh the same) or a finite number of rows > 0 (row i weighs "
+            f"0.5 ** (age_i / recency_half_life), age in rows from the newest), got {recency_half_life!r}"
+        )
+
+
+def recency_weights(n: int, recency_half_life: float) -> th.Tensor:
+    """
+    ``(n,)`` float64 weights of rows in time order (the last row is the newest): row ``i`` weighs
+    ``0.5 ** ((n - 1 - i) / recency_half_life)``, 1 for the newest row.
+
+    :param n: number of rows
+    :param recency_half_life: the age in rows at which a row's weight halves
+    """
+    age = th.arange(n - 1, -1, -1, dtype=th.float64)
+    return th.exp2(-age / float(recency_half_life))
+
+
+def recency_resample(
+    rows: th.Tensor, n: int, recency_half_life: float, n_draws: int, generator: th.Generator | None = None
+) -> th.Tensor:
+    """
+    ``n_draws`` weighted resamples with replacement of the rows ``rows`` of a dataset of ``n`` rows in time order:
+    ``(n_draws, len(rows))`` positions in ``rows``, each drawn with probability proportional to the row's
+    :func:`recency_weights` (the resample of each member in :func:`fit_dynamics_model` with ``recency_half_life``).
+
+    :param rows: ``(m,)`` row indices into the dataset (the training split)
+    :param n: rows in the dataset (the newest is row ``n - 1``)
+    :param recency_half_life: the age in rows at which a row's weight halves
+    :param n_draws: number of independent resamples
+    :param generator: torch generator (CPU)
+    """
+    w = recency_weights(n, recency_half_life)[rows.cpu()]
+    w = w / w.max()  # the newest row of the split weighs 1: no underflow to all zeros
+    return th.multinomial(w.expand(n_draws, -1), rows.shape[0], replacement=True, generator=generator)
+
+
 def successors_from_dones(dones: np.ndarray | th.Tensor, n_envs: int = 1) -> np.ndarray:
     """
     The ``successors`` of :func:`fit_dynamics_model` for a flat dataset whose rows follow each other in time: row ``i``
@@ -199,6 +250,7 @@ def fit_dynamics_model(
     successors: th.Tensor | np.ndarray | None = None,
     multi_step: int = 1,
     multi_step_discount: float = 0.5,
+    recency_half_life: float | None = None,
 ) -> dict[str, float]:
     """
     Fit the ensemble on transitions (warm-starting from its current weights).
@@ -268,10 +320,23 @@ def fit_dynamics_model(
     :param multi_step: number ``K`` of open-loop steps of the training loss (1: the one-step loss, unchanged)
     :param multi_step_discount: weight ``rho`` in ``(0, 1]`` of the open-loop steps: step ``j`` has weight
         ``rho ** j`` (TD-MPC: 0.5)
+    :param recency_half_life: weigh recent rows more, for dynamics that change over time (non-stationary tasks): row
+        ``i`` of ``n`` (rows in time order, the last is the newest) weighs ``0.5 ** (age_i / recency_half_life)`` with
+        ``age_i = n - 1 - i`` **in rows** (for ``n_envs`` interleaved envs, as SB3's flattened buffers, a row's age in
+        env steps is about ``age_i / n_envs``: pass ``n_envs`` times the half-life in steps). Each member's bootstrap
+        resample of the training split draws its rows with probability proportional to their weight (with
+        ``bootstrap=False``: one weighted resample that every member shuffles), so the minibatches are weighted too; the
+        holdout split stays a uniform random split, but the holdout score that early stopping, the best weights kept and
+        the elites watch (and ``holdout_mse``, ``holdout_nll``) is the weighted mean over its rows, so the fit keeps the
+        members that predict the recent dynamics best (the termination cross-entropy and ``holdout_loss`` stay
+        unweighted; with ``holdout_ratio=0`` the score is on training rows, unweighted). The normalisers are fitted on
+        the whole training split. None (default): every row weighs the same, the fit unchanged bit for bit.
+        ``ModelLearningCallback(max_fit_transitions=N)`` forgets the older rows instead
     :return: the same metrics as a dict; with ``multi_step > 1`` also ``window_steps``, the mean number of steps of
         the training windows (at most ``multi_step``); ``train_loss`` is then the multi-step loss
     """
     check_multi_step(multi_step, multi_step_discount)
+    check_recency_half_life(recency_half_life)
     multi_step = int(multi_step)
     start = time.perf_counter()
     device = model.device
@@ -327,7 +392,14 @@ def fit_dynamics_model(
                 stacklevel=2,
             )
 
-    if bootstrap:
+    w_hold: th.Tensor | None = None
+    if recency_half_life is not None:
+        drawn = recency_resample(train_idx, n, float(recency_half_life), n_members if bootstrap else 1, generator)
+        members_idx = drawn.expand(n_members, -1).to(device)
+        if n_holdout > 0:
+            w = recency_weights(n, float(recency_half_life))[hold_idx.cpu()]
+            w_hold = (w / w.sum()).to(device=device, dtype=x_norm.dtype)
+    elif bootstrap:
         members_idx = th.randint(n_train, (n_members, n_train), generator=generator).to(device)
     else:
         members_idx = th.arange(n_train, device=device).expand(n_members, -1)
@@ -346,16 +418,28 @@ def fit_dynamics_model(
             xs, ys, ts = x_hold, y_hold, t_hold
         return xs, ys, ts
 
+    def rows_mean(per_row: th.Tensor) -> th.Tensor:
+        """``(n_members, rows)`` -> ``(n_members,)``: the mean over the holdout rows, recency-weighted if asked."""
+        if w_hold is None:
+            return per_row.mean(dim=1)
+        return (per_row * w_hold).sum(dim=1)
+
+    def mse_of(mean: th.Tensor, ys: th.Tensor) -> th.Tensor:
+        """Per-member holdout MSE (over rows and target dimensions), recency-weighted over rows if asked."""
+        if w_hold is None:
+            return ((mean - ys) ** 2).mean(dim=(1, 2))  # the unweighted expression, bit for bit
+        return rows_mean(((mean - ys) ** 2).mean(dim=2))
+
     def holdout_scores() -> tuple[th.Tensor, th.Tensor]:
         """Per-member holdout score watched by early stopping and elite selection (MSE, or NLL for a mixture head)
         and loss (normalised units)."""
         xs, ys, ts = holdout_data()
         with th.no_grad():
             if mixture:
-                score = model.nll(xs, ys).mean(dim=1)
+                score = rows_mean(model.nll(xs, ys))
             else:
                 mean, _ = model(xs)
-                score = ((mean - ys) ** 2).mean(dim=(1, 2))
+                score = mse_of(mean, ys)
             e = xs.unsqueeze(0).expand(n_members, -1, -1)
             ts_e = ts.unsqueeze(0).expand(n_members, -1) if ts is not None else None
             _, per_member = model.loss(e, ys.unsqueeze(0).expand(n_members, -1, -1), ts_e)
@@ -368,7 +452,7 @@ def fit_dynamics_model(
         """Per-member holdout NLL (nats per target dimension, normalised units) of a probabilistic head."""
         xs, ys, _ = holdout_data()
         with th.no_grad():
-            return model.nll(xs, ys).mean(dim=1)
+            return rows_mean(model.nll(xs, ys))
 
     def holdout_mse_of_mean() -> th.Tensor:
         """Per-member holdout MSE of the mixture's mean (plus the termination cross-entropy, as the other heads'
@@ -376,7 +460,7 @@ def fit_dynamics_model(
         xs, ys, ts = holdout_data()
         with th.no_grad():
             mean, _ = model(xs)
-            mse = ((mean - ys) ** 2).mean(dim=(1, 2))
+            mse = mse_of(mean, ys)
             if ts is not None:
                 e = xs.unsqueeze(0).expand(n_members, -1, -1)
                 mse = mse + model.termination_bce(e, ys.unsqueeze(0).expand(n_members, -1, -1),
