@@ -15,6 +15,7 @@ from sb3_mbrl.dyna_dqn import DynaDQN
 from sb3_mbrl.dyna_q import DynaQ
 from sb3_mbrl.mbpo import MBPO
 from sb3_mbrl.mcts import MCTSPolicy
+from sb3_mbrl.muzero import MuZero, MuZeroPolicy
 from sb3_mbrl.pets import PETS, MPCPolicy
 
 # Read version from file
@@ -29,6 +30,8 @@ __all__ = [
     "PETS",
     "MPCPolicy",
     "MCTSPolicy",
+    "MuZero",
+    "MuZeroPolicy",
     "DiagnosticsCallback",
     "DynamicsModelSaveMixin",
     "EnsembleDynamicsModel",

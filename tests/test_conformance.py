@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_mbrl import MBPO, PETS, DynaDQN, DynaQ
+from sb3_mbrl import MBPO, PETS, DynaDQN, DynaQ, MuZero
 
 
 @dataclass
@@ -67,6 +67,9 @@ CASES = [
         planner="mcts", planner_kwargs=dict(n_simulations=4, rollout_depth=3, n_rollouts=1),
         learning_starts=100, model_train_freq=100,
     ), policy="MPCPolicy", label="PETS-mcts"),
+    Case(MuZero, "CartPole-v1", dict(
+        policy_kwargs=dict(net_arch=[16], latent_dim=8), n_simulations=4, batch_size=16, learning_starts=100,
+    ), policy="MuZeroPolicy"),
 ]
 
 
