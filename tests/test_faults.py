@@ -327,7 +327,7 @@ SPACE_CASES = [
     ("PETS", IMAGE, BOX, "image observations are not supported"),
     ("PETS", MATRIX, BOX, "gymnasium.wrappers.FlattenObservation"),
     ("MBPO", BOX, DISCRETE, "for Discrete actions use sb3_mbrl.DynaDQN"),
-    ("PETS", BOX, DISCRETE, "for Discrete actions use sb3_mbrl.DynaDQN"),
+    ("PETS", BOX, DISCRETE, "for Discrete actions pass planner='mcts'.*or use sb3_mbrl.DynaDQN"),
     ("DynaDQN", BOX, BOX, "only Discrete action spaces.*sb3_mbrl.MBPO"),
     ("MBPO", BOX, UNBOUNDED, "bounded Box action space.*RescaleAction.*ClipAction"),
     ("PETS", BOX, UNBOUNDED, "bounded Box action space.*RescaleAction.*ClipAction"),
