@@ -120,8 +120,8 @@ def test_flatten_dict_on_a_gymnasium_robotics_task():
 
 
 def test_fetch_reach_builds_and_steps():
-    # the `robotics` extra pins a mujoco that gymnasium-robotics' Fetch tasks build with (mujoco 4 fails an
-    # assertion inside gymnasium-robotics 1.4.2): `pip install "sb3-mbrl[robotics]"`
+    # the `robotics` extra pins a mujoco that gymnasium-robotics' Fetch tasks build with (3.3.7; 3.17 and 4.x fail
+    # an assertion inside gymnasium-robotics 1.4.2): `pip install "sb3-mbrl[robotics]"`
     gymnasium_robotics = pytest.importorskip("gymnasium_robotics")
     gym.register_envs(gymnasium_robotics)
     env = gym.make("FetchReach-v4")
