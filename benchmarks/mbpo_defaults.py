@@ -172,6 +172,12 @@ def report(tag: str, command: str) -> None:
                 "seeds_reaching_level": sum(f is not None for f in firsts),
             }
             summary["machine"] = by_algo[algo][0]["machine"]
+        if "mbpo" in entry["algos"] and "sac" in entry["algos"]:
+            # the same budget: MBPO's final evaluation against SAC's evaluation at MBPO's last step
+            budget = TASKS[env_id]
+            sac_same = [m for r in by_algo["sac"] for st, m, _ in r["curve"] if st == budget]
+            entry["mbpo_final_median"] = float(np.median([r["curve"][-1][1] for r in by_algo["mbpo"]]))
+            entry["sac_at_mbpo_budget_median"] = float(np.median(sac_same)) if sac_same else None
         if "mbpo" in entry["algos"] and "sac" in entry["algos"] and sac_final is not None:
             m, s = entry["algos"]["mbpo"]["median_first_at_level"], entry["algos"]["sac"]["median_first_at_level"]
             entry["steps_ratio_mbpo_over_sac"] = float(m / s) if np.isfinite(m) and np.isfinite(s) else None
