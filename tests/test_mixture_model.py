@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from helpers import assert_chunked_sampling_matches
 from torch.nn import functional as F
 
 from sb3_mbrl import MBPO, PETS
@@ -133,16 +134,7 @@ def test_mixture_chunked_sampling_matches_single_batch(fitted_heads):
     model = fitted_heads[0]["mixture"]
     obs = np.repeat(GRID, 10, 0)
     act = np.zeros_like(obs)
-    full = {p: model.sample(obs, act, propagation=p, deterministic=True, return_disagreement=True)
-            for p in ("fixed", "mean")}
-    model.sample_chunk_rows = 32
-    try:
-        for p, ref in full.items():
-            chunked = model.sample(obs, act, propagation=p, deterministic=True, return_disagreement=True)
-            assert th.allclose(chunked.next_obs, ref.next_obs, atol=1e-5), p
-            assert th.allclose(chunked.disagreement, ref.disagreement, atol=1e-5), p
-    finally:
-        model.sample_chunk_rows = 4096
+    assert_chunked_sampling_matches(model, obs, act, chunk_rows=32)
 
 
 def test_mixture_fit_reports_holdout_nll_and_selects_elites_by_it():

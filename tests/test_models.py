@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from helpers import assert_chunked_sampling_matches
 from stable_baselines3.common.logger import Logger
 
 from sb3_mbrl.common.models import (
@@ -312,16 +313,7 @@ def test_diverging_fit_restores_model(pendulum, monkeypatch):
 def test_chunked_sampling_matches_single_batch(fitted):
     _, d, model = fitted
     obs, act = d["obs"][:500], d["act"][:500]
-    full = {p: model.sample(obs, act, propagation=p, deterministic=True, return_disagreement=True)
-            for p in ("fixed", "mean")}
-    model.sample_chunk_rows = 64
-    try:
-        for p, ref in full.items():
-            chunked = model.sample(obs, act, propagation=p, deterministic=True, return_disagreement=True)
-            assert th.allclose(chunked.next_obs, ref.next_obs, atol=1e-5), p
-            assert th.allclose(chunked.disagreement, ref.disagreement, atol=1e-5), p
-    finally:
-        model.sample_chunk_rows = 4096
+    assert_chunked_sampling_matches(model, obs, act, chunk_rows=64)
 
 
 def angle_as_sin_cos(obs):

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from helpers import Collect
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.logger import Logger
 
 from sb3_mbrl import PETS, ModelPredictionError, MPCPolicy
 from sb3_mbrl.common import tasks
@@ -223,14 +224,6 @@ def test_planning_dtype_bfloat16():
 # ---------------------------------------------------------------------------------------------------------------
 # Schedule, callbacks, logging
 # ---------------------------------------------------------------------------------------------------------------
-
-
-class Collect(KVWriter):
-    def __init__(self):
-        self.records: list[dict] = []
-
-    def write(self, key_values, key_excluded, step=0):
-        self.records.append(dict(key_values))
 
 
 def test_schedule_logging_and_callbacks():

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from helpers import Collect
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.logger import KVWriter, Logger
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_mbrl import PETS, MPCPolicy
@@ -35,14 +36,6 @@ def tiny(env="CartPole-v1", **overrides) -> PETS:
 
 def probe_obs(n: int = 4) -> np.ndarray:
     return np.random.default_rng(0).uniform(-0.05, 0.05, size=(n, 4)).astype(np.float32)
-
-
-class Collect(KVWriter):
-    def __init__(self):
-        self.records: list[dict] = []
-
-    def write(self, key_values, key_excluded, step=0):
-        self.records.append(dict(key_values))
 
 
 # ---------------------------------------------------------------------------------------------------------------
