@@ -15,6 +15,9 @@ Usage::
 
     OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py --seeds 0 1 2 3 4 --jobs 2 --tag v1
     python benchmarks/mbpo_defaults.py --report --tag v1
+    # an ablation of MBPO against the same SAC runs
+    OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py --algos mbpo --override '{"learning_starts": 250}' --tag ls250
+    python benchmarks/mbpo_defaults.py --report --tag ls250 --baseline-tag v1
 
 Each (task, algorithm, seed) is one process writing ``results/mbpo_defaults/<tag>/<env>/<algo>_seed<k>.json``;
 ``--report`` writes ``results/mbpo_defaults_<tag>.json`` and ``.png``.
@@ -121,7 +124,7 @@ def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overr
         }, indent=1))
 
 
-def report(tag: str, command: str) -> None:
+def report(tag: str, command: str, baseline_tag: str | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -129,11 +132,16 @@ def report(tag: str, command: str) -> None:
 
     folder = RESULTS / "mbpo_defaults" / tag
     envs = [e for e in TASKS if (folder / e).is_dir()]
-    summary: dict = {"benchmark": "mbpo_class_defaults_vs_sac", "tag": tag, "command": command, "sac_factor": SAC_FACTOR,
+    summary: dict = {"benchmark": "mbpo_class_defaults_vs_sac", "tag": tag, "baseline_tag": baseline_tag,
+                     "command": command, "sac_factor": SAC_FACTOR,
                      "date": datetime.datetime.now().isoformat(timespec="seconds"), "tasks": {}}
     fig, axes = plt.subplots(2, (len(envs) + 1) // 2, figsize=(4.5 * ((len(envs) + 1) // 2), 7.5), squeeze=False)
     for ax, env_id in zip(axes.flat, envs, strict=False):
         runs = [json.loads(p.read_text()) for p in sorted((folder / env_id).glob("*.json"))]
+        if baseline_tag is not None:  # an ablation of MBPO: SAC's runs (and level) come from the baseline's tag
+            runs = [r for r in runs if r["algo"] != "sac"]
+            base = RESULTS / "mbpo_defaults" / baseline_tag / env_id
+            runs += [json.loads(p.read_text()) for p in sorted(base.glob("sac_seed*.json"))]
         by_algo = {a: sorted([r for r in runs if r["algo"] == a], key=lambda r: r["seed"]) for a in ("mbpo", "sac")}
         low = random_return(env_id)
         sac_final = float(np.median([np.mean([c[1] for c in r["curve"][-3:]]) for r in by_algo["sac"]])) \
@@ -211,6 +219,8 @@ def main() -> None:
     parser.add_argument("--override", default="{}", help="JSON dict of MBPO keyword overrides (an ablation)")
     parser.add_argument("--tag", default="defaults")
     parser.add_argument("--report", action="store_true")
+    parser.add_argument("--baseline-tag", default=None,
+                        help="with --report: take SAC's runs from this tag (an MBPO ablation run with --algos mbpo)")
     parser.add_argument("--_run", nargs=3, metavar=("ENV", "ALGO", "SEED"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     sys.path.insert(0, str(HERE))
@@ -219,7 +229,7 @@ def main() -> None:
     custom_envs.register_custom_envs()
     command = "OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py " + " ".join(sys.argv[1:])
     if args.report:
-        report(args.tag, command)
+        report(args.tag, command, args.baseline_tag)
         return
     if args._run:
         env_id, algo, seed = args._run[0], args._run[1], int(args._run[2])

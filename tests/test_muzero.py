@@ -9,6 +9,7 @@ import torch as th
 from gymnasium import spaces
 from gymnasium.wrappers import TimeLimit
 
+from sb3_mbrl.common.envs import CombinationLockEnv
 from sb3_mbrl.muzero import MuZero
 from sb3_mbrl.muzero.policies import (
     inverse_value_transform,
@@ -20,38 +21,8 @@ from sb3_mbrl.muzero.policies import (
 TINY = dict(policy_kwargs=dict(net_arch=[16], latent_dim=8), n_simulations=4, batch_size=16, learning_starts=20)
 
 
-class CombinationLock(gym.Env):
-    """
-    A chain of ``len(pattern) + 1`` cells (one-hot observations) from cell 0 to the goal at the far end: the action
-    ``pattern[i]`` moves from cell ``i`` one cell forward, the other one cell back. Reward 1 only at the goal, which
-    ends the episode. The right action changes from cell to cell, so that always taking one action fails.
-    """
-
-    def __init__(self, pattern: tuple[int, ...] = (1, 0, 0, 1, 0)) -> None:
-        self.pattern = pattern
-        self.n_cells = len(pattern) + 1
-        self.observation_space = spaces.Box(0.0, 1.0, (self.n_cells,), np.float32)
-        self.action_space = spaces.Discrete(2)
-        self.cell = 0
-
-    def _obs(self) -> np.ndarray:
-        obs = np.zeros(self.n_cells, np.float32)
-        obs[self.cell] = 1.0
-        return obs
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        self.cell = 0
-        return self._obs(), {}
-
-    def step(self, action):
-        self.cell = self.cell + 1 if action == self.pattern[self.cell] else max(self.cell - 1, 0)
-        done = self.cell == self.n_cells - 1
-        return self._obs(), float(done), done, False, {}
-
-
 def make_lock(limit: int = 15) -> gym.Env:
-    return TimeLimit(CombinationLock(), limit)
+    return TimeLimit(CombinationLockEnv(), limit)
 
 
 def success_rate(act, n_episodes: int) -> float:
@@ -67,6 +38,28 @@ def success_rate(act, n_episodes: int) -> float:
 
 
 # ---------------------------------------------------------------------------------------------- construction
+
+
+def test_combination_lock_env():
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make("sb3_mbrl/CombinationLock-v0")
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.spec.max_episode_steps == 15
+    obs, _ = env.reset(seed=0)
+    assert obs.argmax() == 0
+    obs, reward, terminated, _, _ = env.step(0)  # wrong in cell 0: stays at cell 0
+    assert obs.argmax() == 0 and reward == 0.0 and not terminated
+    for i, action in enumerate((1, 0, 0, 1, 0)):
+        obs, reward, terminated, _, _ = env.step(action)
+        assert obs.argmax() == i + 1
+        assert (reward, terminated) == ((1.0, True) if i == 4 else (0.0, False))
+    env.reset()
+    env.step(1)
+    obs, *_ = env.step(1)  # wrong in cell 1: one cell back
+    assert obs.argmax() == 0
+    with pytest.raises(ValueError, match="pattern"):
+        CombinationLockEnv(pattern=(0, 2))
 
 
 def test_refuses_box_actions_and_image_observations():

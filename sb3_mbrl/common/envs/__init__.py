@@ -1,6 +1,7 @@
 """Gymnasium environments of sb3-mbrl (registered on import), learned-model envs, observation wrappers and test tasks."""
 
 from sb3_mbrl.common.envs.cartpole import register_cartpole_envs
+from sb3_mbrl.common.envs.combination_lock import CombinationLockEnv, register_combination_lock
 from sb3_mbrl.common.envs.mazes import BlockingMaze, DynaMaze, GridMaze, ShortcutMaze, register_mazes
 from sb3_mbrl.common.envs.model_env import ModelEnv, ModelVecEnv, make_start_state_sampler, start_states_from_env
 from sb3_mbrl.common.envs.wrappers import (
@@ -11,11 +12,13 @@ from sb3_mbrl.common.envs.wrappers import (
 )
 
 register_cartpole_envs()
+register_combination_lock()
 register_mazes()
 
 __all__ = [
     "ActionHistoryObservation",
     "BlockingMaze",
+    "CombinationLockEnv",
     "DynaMaze",
     "FlattenDictObservation",
     "GridMaze",
@@ -26,6 +29,7 @@ __all__ = [
     "ShortcutMaze",
     "make_start_state_sampler",
     "register_cartpole_envs",
+    "register_combination_lock",
     "register_mazes",
     "start_states_from_env",
 ]
