@@ -24,10 +24,13 @@ Run (one torch thread, low priority, e.g. in the background)::
     OMP_NUM_THREADS=1 nohup nice -n 5 python benchmarks/dyna_dqn_cartpole.py > /tmp/dyna_dqn_bench.log 2>&1 &
 
 Runs already in the JSON are skipped (the run resumes); ``--plot-only`` redraws the PNG. ``--reuse-runs FILE``
-takes the baselines' runs (``dqn``, ``dqn_matched``) from an earlier results file instead of training them again,
-when that file's protocol and DQN settings are the same as this run's (the baselines do not depend on DynaDQN's
-model settings, and seeded CPU runs reproduce exactly); reused runs carry ``reused_from``. ``--check-reuse SEED``
-retrains that seed's baselines anyway and fails if a curve differs from the reused one.
+takes the baselines' runs (``dqn``, ``dqn_matched``, and ``dqn_nstep`` / ``dqn_matched_nstep`` where their n is the
+same) from an earlier results file instead of training them again, when that file's protocol and DQN settings are the
+same as this run's (the baselines do not depend on DynaDQN's model settings, and seeded CPU runs reproduce exactly);
+reused runs carry ``reused_from``. ``--diagnostics`` adds :class:`sb3_mbrl.DiagnosticsCallback`'s values (Q estimate
+against the Monte-Carlo return, model error on the policy's states, TD loss on real and imagined rows) to each
+evaluation record; they run on their own env and RNG streams, so the curves are those of a run without them.
+``--check-reuse SEED`` retrains that seed's baselines anyway and fails if a curve differs from the reused one.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-from sb3_mbrl import DynaDQN  # noqa: E402
+from sb3_mbrl import DiagnosticsCallback, DynaDQN  # noqa: E402
 
 ENV_ID = "CartPole-v1"
 SOLVED = 475.0
@@ -74,9 +77,11 @@ class PeriodicEval(BaseCallback):
     """Deterministic evaluation every ``eval_freq`` env steps; records return, gradient updates and time."""
 
     def __init__(
-        self, eval_env: Any, eval_freq: int, n_eval_episodes: int, verbose_evals: bool = False, stop_when_solved: bool = False
+        self, eval_env: Any, eval_freq: int, n_eval_episodes: int, verbose_evals: bool = False, stop_when_solved: bool = False,
+        diagnostics: Any = None,
     ) -> None:
         super().__init__()
+        self.diagnostics = diagnostics  # a DiagnosticsCallback whose latest values go into each record
         self.verbose_evals = verbose_evals
         self.stop_when_solved = stop_when_solved
         self.eval_env = eval_env
@@ -97,6 +102,8 @@ class PeriodicEval(BaseCallback):
                     wall_s=time.perf_counter() - self.start,
                 )
             )
+            if self.diagnostics is not None and self.diagnostics.last_metrics:
+                self.records[-1]["diagnostics"] = dict(self.diagnostics.last_metrics)  # type: ignore[assignment]
             if self.verbose_evals:
                 r = self.records[-1]
                 print(f"  {r['timesteps']} steps, {r['n_updates']} updates: {r['mean_return']:.1f} ({r['wall_s']:.0f} s)",
@@ -174,10 +181,12 @@ def run_one(method: str, seed: int, args: argparse.Namespace, zoo: dict[str, Any
     th.set_num_threads(1)
     agent = make_agent(method, seed, zoo, args.dyna_kwargs)
     eval_env = make_vec_env(ENV_ID, n_envs=1, seed=seed + 10_000)
+    # the diagnostics run on their own env and RNG streams: the training run is the same with and without them
+    diagnostics = DiagnosticsCallback(diagnostics_freq=args.eval_freq, seed=seed, dump=False) if args.diagnostics else None
     callback = PeriodicEval(eval_env, args.eval_freq, args.n_eval_episodes, verbose_evals=args.print_evals,
-                            stop_when_solved=args.stop_when_solved)
+                            stop_when_solved=args.stop_when_solved, diagnostics=diagnostics)
     start = time.perf_counter()
-    agent.learn(total_timesteps=args.total_timesteps, callback=callback)
+    agent.learn(total_timesteps=args.total_timesteps, callback=[c for c in (diagnostics, callback) if c is not None])
     return dict(
         method=method,
         seed=seed,
@@ -252,6 +261,50 @@ def plot(results: dict[str, Any], path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    if any("diagnostics" in c for r in results["runs"] for c in r["curve"]):
+        plot_diagnostics(results, os.path.splitext(path)[0] + "_diagnostics.png")
+
+
+def plot_diagnostics(results: dict[str, Any], path: str) -> None:
+    """One column per run with diagnostics: return, Q(s0, a0) against the Monte-Carlo return, TD losses, model error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [r for r in results["runs"] if any("diagnostics" in c for c in r["curve"])]
+    fig, axes = plt.subplots(4, len(runs), figsize=(4.2 * len(runs), 11), squeeze=False, sharex="col")
+    for col, r in enumerate(runs):
+        steps = np.array([c["timesteps"] for c in r["curve"]]) / 1e3
+        diag = [c.get("diagnostics", {}) for c in r["curve"]]
+
+        def series(key: str, diag: list[dict[str, float]] = diag) -> np.ndarray:
+            return np.array([d.get(key, np.nan) for d in diag], dtype=float)
+
+        ax = axes[0, col]
+        ax.plot(steps, [c["mean_return"] for c in r["curve"]], color="k")
+        ax.axhline(SOLVED, color="grey", ls="--", lw=0.8)
+        ax.set_title(f"{r['method']} seed {r['seed']}")
+        ax.set_ylabel("eval return")
+        ax = axes[1, col]
+        ax.plot(steps, series("q_estimate"), label="Q(s0, a0)")
+        ax.plot(steps, series("mc_return"), label="discounted MC return")
+        ax.set_ylabel("value (return units)")
+        ax = axes[2, col]
+        ax.semilogy(steps, series("critic_loss_real"), label="TD loss, real rows")
+        ax.semilogy(steps, series("critic_loss_imagined"), label="TD loss, imagined rows")
+        ax = axes[3, col]
+        ax.semilogy(steps, series("model_one_step_error"), label="model 1-step error / state std")
+        ax.semilogy(steps, series("model_k_step_error"), label="model 5-step error / state std")
+        ax.set_xlabel("env steps (thousands)")
+        for row in range(1, 4):
+            axes[row, col].legend(fontsize=7)
+        for row in range(4):
+            axes[row, col].grid(alpha=0.3)
+    fig.suptitle("DiagnosticsCallback (3 greedy episodes per evaluation)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 # settings a baseline's run depends on (a reused run must agree on all of them)
@@ -259,7 +312,8 @@ BASELINE_KEYS = ("env_id", "total_timesteps", "eval_freq", "n_eval_episodes", "e
 
 
 def reusable_runs(path: str, settings: dict[str, Any], methods: list[str]) -> list[dict[str, Any]]:
-    """The ``dqn``/``dqn_matched`` runs of an earlier results file whose settings are this run's."""
+    """The baseline runs (``dqn``, ``dqn_matched``, and the n-step ones where their n is this run's) of an earlier
+    results file whose settings are this run's."""
     with open(path) as f:
         old = json.load(f)
     for key in BASELINE_KEYS:
@@ -270,6 +324,11 @@ def reusable_runs(path: str, settings: dict[str, Any], methods: list[str]) -> li
     if "dqn_matched" in methods and not matched_ok:
         raise ValueError(f"--reuse-runs {path}: its {key} {old['settings'].get(key)!r} is not {settings[key]!r}")
     keep = [m for m in ("dqn", "dqn_matched") if m in methods]
+    # the n-step baselines also depend on n (DynaDQN's imagined_n_steps): reused only where it is the same
+    old_n = old["settings"].get("dyna_dqn_model_settings", {}).get("imagined_n_steps")
+    same_n = old_n is not None and old_n == settings["dyna_dqn_model_settings"]["imagined_n_steps"]
+    keep += [m for m in ("dqn_nstep",) if m in methods and same_n]
+    keep += [m for m in ("dqn_matched_nstep",) if m in methods and same_n and matched_ok]
     return [{**r, "reused_from": os.path.relpath(path, os.path.join(HERE, ".."))}
             for r in old["runs"] if r["method"] in keep and r["seed"] in settings["seeds"]]
 
@@ -288,6 +347,8 @@ def main() -> None:
     )
     parser.add_argument("--out", default=os.path.join(HERE, "results", "dyna_dqn_cartpole.json"))
     parser.add_argument("--print-evals", action="store_true", help="print every evaluation")
+    parser.add_argument("--diagnostics", action="store_true",
+                        help="run DiagnosticsCallback every --eval-freq steps; its latest values go into each curve record")
     parser.add_argument("--stop-when-solved", action="store_true", help="quick checks only (curves end early)")
     parser.add_argument("--plot-only", action="store_true")
     parser.add_argument("--reuse-runs", default=None, help="results JSON to take the dqn/dqn_matched runs from")
@@ -322,13 +383,15 @@ def main() -> None:
         metric="env steps (and gradient updates) at the third of the first three consecutive evaluations >= 475",
         zoo_dqn_hyperparams={k: (v if not isinstance(v, float) else float(v)) for k, v in zoo.items()},
         dyna_dqn_overrides={k: v for k, v in args.dyna_kwargs.items() if k != "termination_fn"},
+        diagnostics=bool(args.diagnostics),
         dyna_dqn_termination="learned head" if args.learned_termination else "CartPole's known function (registry)",
         dyna_dqn_and_dqn_matched_dqn_settings=dqn_side(args.dyna_kwargs),
         dyna_dqn_model_settings={
             k: dyna_dqn_setting(k, args.dyna_kwargs)
             for k in (
                 "model_kwargs", "model_fit_kwargs", "model_train_freq", "rollouts_per_step", "rollout_schedule",
-                "epoch_length", "model_retain_epochs", "real_ratio", "imagined_n_steps",
+                "epoch_length", "model_retain_epochs", "real_ratio", "imagined_n_steps", "imagined_first_action",
+                "imagined_exploration_rate",
             )
         },
     )

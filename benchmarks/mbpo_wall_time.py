@@ -40,7 +40,9 @@ sys.path.insert(0, str(HERE.parent))
 INITIAL = 5000
 OURS_KWARGS = dict(
     learning_starts=INITIAL, epoch_length=250, model_train_freq=250, rollout_schedule=(1, 15, 1, 1),
-    rollouts_per_step=400, gradient_steps=10, real_ratio=0.0,
+    # mbrl-lib trains SAC on imagined rows only (real_data_ratio 0); MBPO refuses real_ratio=0 (a batch must hold a
+    # real row): one real row in each batch of 256
+    rollouts_per_step=400, gradient_steps=10, real_ratio=1 / 256,
     model_kwargs=dict(
         n_members=7, n_elites=5, hidden_sizes=(200, 200, 200, 200), learning_rate=1e-3, weight_decays=[1e-5] * 5
     ),

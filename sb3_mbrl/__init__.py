@@ -11,6 +11,7 @@ from sb3_mbrl.common.envs import ModelEnv, ModelVecEnv
 from sb3_mbrl.common.model_based import DynamicsModelSaveMixin
 from sb3_mbrl.common.model_state import ModelBasedState
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelFitError, ModelPredictionError, fit_dynamics_model
+from sb3_mbrl.dreamer import Dreamer, DreamerPolicy
 from sb3_mbrl.dyna_dqn import DynaDQN
 from sb3_mbrl.dyna_q import DynaQ
 from sb3_mbrl.mbpo import MBPO
@@ -32,6 +33,8 @@ __all__ = [
     "MCTSPolicy",
     "MuZero",
     "MuZeroPolicy",
+    "Dreamer",
+    "DreamerPolicy",
     "DiagnosticsCallback",
     "DynamicsModelSaveMixin",
     "EnsembleDynamicsModel",

@@ -323,3 +323,39 @@ def sample_dyna_q_params(trial: Any, n_actions: int, n_envs: int, additional_arg
     return _sample(DYNA_Q_SPACE, trial, convert_dyna_q_params)
 
 
+
+
+#: Dreamer: the discount, the world model's learning rate, updates per env step (``train_freq``), the sequence
+#: length, the imagination horizon, the entropy bonus and the network size.
+DREAMER_SPACE: SearchSpace = (
+    ("one_minus_gamma", ("gamma",), _float("one_minus_gamma", 1e-3, 0.05, log=True)),
+    ("learning_rate", ("learning_rate",), _float("learning_rate", 1e-4, 3e-3, log=True)),
+    ("train_freq", ("train_freq",), _categorical("train_freq", [1, 2, 5, 10])),
+    ("sequence_length", ("sequence_length",), _categorical("sequence_length", [16, 32, 64])),
+    ("imagination_horizon", ("imagination_horizon",), _categorical("imagination_horizon", [5, 10, 15])),
+    ("ent_coef", ("ent_coef",), _float("ent_coef", 1e-4, 1e-2, log=True)),
+    ("net_arch", ("policy_kwargs",), _categorical("net_arch", list(NET_ARCHS))),
+)
+
+
+def convert_dreamer_params(params: dict[str, Any]) -> dict[str, Any]:
+    """
+    Optuna params of :func:`sample_dreamer_params` to Dreamer arguments.
+
+    :param params: the raw values (``trial.params``)
+    :return: constructor arguments
+    """
+    return _convert_common(params)
+
+
+def sample_dreamer_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """
+    Optuna sampler for Dreamer (:data:`DREAMER_SPACE`), with rl-zoo3's sampler signature.
+
+    :param trial: the Optuna trial
+    :param n_actions: number of actions of the env (unused)
+    :param n_envs: number of parallel envs (unused)
+    :param additional_args: rl-zoo3's extra arguments (unused)
+    :return: constructor arguments
+    """
+    return _sample(DREAMER_SPACE, trial, convert_dreamer_params)

@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_mbrl import MBPO, PETS, DynaDQN, DynaQ, MuZero
+from sb3_mbrl import MBPO, PETS, Dreamer, DynaDQN, DynaQ, MuZero
 
 
 @dataclass
@@ -70,6 +70,11 @@ CASES = [
     Case(MuZero, "CartPole-v1", dict(
         policy_kwargs=dict(net_arch=[16], latent_dim=8), n_simulations=4, batch_size=16, learning_starts=100,
     ), policy="MuZeroPolicy"),
+    Case(Dreamer, "Pendulum-v1", dict(
+        policy_kwargs=dict(net_arch=[16], deter_dim=16, n_latents=4, n_classes=4, rssm_hidden_dim=16, embed_dim=8,
+                           n_bins=31),
+        batch_size=4, sequence_length=8, imagination_horizon=3, learning_starts=100, train_freq=10,
+    ), policy="DreamerPolicy"),
 ]
 
 

@@ -181,6 +181,42 @@ def test_imagination_is_epsilon_greedy():
     assert 0.4 < frac_greedy < 0.6  # uniform over 2 actions
 
 
+def test_uniform_first_imagined_action():
+    agent = tiny(imagined_first_action="uniform")
+    agent.exploration_rate = 0.0
+    imagination = agent.model_callbacks()[1]
+    assert imagination.first_action == "uniform"
+    agent.learn(300)  # one fit, then rollouts whose first action is uniform
+    imagination.init_callback(agent)
+    pool = agent.replay_buffer.imagined
+    pool.clear()
+    agent.exploration_rate = 0.0  # later steps greedy: only the first one may depart from the policy
+    imagination.n_steps = 1
+    imagination.imagine(500)  # k = 2: at most 1,000 rows, within the pool's 1,600
+    first = pool.actions[:500].reshape(-1)  # the rows of the first imagined step come first
+    greedy = agent.policy._predict(th.as_tensor(pool.observations[:500]), deterministic=True).reshape(-1).numpy()
+    assert 0.35 < (first == greedy).mean() < 0.65
+    rest = slice(500, pool.size)
+    assert pool.size > 600
+    later_greedy = agent.policy._predict(th.as_tensor(pool.observations[rest]), deterministic=True).reshape(-1).numpy()
+    assert np.array_equal(pool.actions[rest].reshape(-1), later_greedy)
+    with pytest.raises(ValueError, match="imagined_first_action"):
+        DynaDQN("MlpPolicy", "CartPole-v1", imagined_first_action="random")
+
+
+def test_imagined_exploration_rate_is_fixed():
+    agent = tiny(imagined_exploration_rate=0.0)
+    agent.learn(300)
+    imagination = agent.model_callbacks()[1]
+    imagination.init_callback(agent)
+    obs = th.as_tensor(agent.replay_buffer.sample_real_obs(2000), dtype=th.float32)
+    agent.exploration_rate = 1.0  # the behaviour policy explores; the imagined rollouts stay greedy
+    act = imagination.policy_fn(agent)
+    assert th.equal(act(obs), agent.policy._predict(obs, deterministic=True).reshape(-1))
+    with pytest.raises(ValueError, match="imagined_exploration_rate"):
+        DynaDQN("MlpPolicy", "CartPole-v1", imagined_exploration_rate=1.5)
+
+
 def _params(module):
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
 

@@ -167,13 +167,15 @@ def sac_like_policy_fn(algorithm: Any) -> Callable[[th.Tensor], th.Tensor]:
     return act
 
 
-def epsilon_greedy_policy_fn(algorithm: Any) -> Callable[[th.Tensor], th.Tensor]:
-    """DQN-style acting: greedy on Q with probability ``1 - exploration_rate``, else uniform random."""
+def epsilon_greedy_policy_fn(algorithm: Any, epsilon: float | None = None) -> Callable[[th.Tensor], th.Tensor]:
+    """DQN-style acting: greedy on Q with probability ``1 - epsilon``, else uniform random (``epsilon`` None: the
+    algorithm's current ``exploration_rate``)."""
 
     def act(obs: th.Tensor) -> th.Tensor:
         greedy = algorithm.policy._predict(obs, deterministic=True).reshape(-1)
         n = greedy.shape[0]
-        explore = th.rand(n, device=greedy.device) < algorithm.exploration_rate
+        rate = algorithm.exploration_rate if epsilon is None else epsilon
+        explore = th.rand(n, device=greedy.device) < rate
         random_actions = th.randint(algorithm.action_space.n, (n,), device=greedy.device)
         return th.where(explore, random_actions, greedy)
 
@@ -206,6 +208,10 @@ class ImaginationCallback(BaseCallback):
         discount. The rollout follows the current policy, so these returns are on-policy (unlike n-step returns
         over old replay data). 1 (default): one-step rows, as in MBPO; it only matters with rollouts longer than one
         step. With ``VecNormalize(norm_reward=True)`` the n-step sum is scaled (and clipped) as one reward.
+    :param first_action: ``"policy"`` (default): every imagined action comes from ``policy_fn``; ``"uniform"`` (Discrete
+        action spaces): the first action of each rollout is uniformly random, the later ones the policy's, so the
+        imagined rows value every action of the start states under the current policy (real replay only holds the
+        logged actions; see ``benchmarks/README.md``, DynaDQN)
     :param verbose: verbosity level
     """
 
@@ -218,11 +224,15 @@ class ImaginationCallback(BaseCallback):
         rollout_batch_size: int = 50_000,
         policy_fn: Callable[[Any], Callable[[th.Tensor], th.Tensor]] | None = None,
         n_steps: int = 1,
+        first_action: str = "policy",
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
         rollout_length(rollout_schedule, 0)  # validates
         self.n_steps = check_n_steps(n_steps)
+        if first_action not in ("policy", "uniform"):
+            raise ValueError(f"first_action must be 'policy' or 'uniform', got {first_action!r}")
+        self.first_action = first_action
         self.rollouts_per_step = rollouts_per_step
         self.rollout_schedule = tuple(rollout_schedule)
         self.epoch_length = epoch_length
@@ -237,6 +247,8 @@ class ImaginationCallback(BaseCallback):
         self._fits_seen = ModelBasedState.of(self.model).n_fits
         if self.policy_fn is None:
             self.policy_fn = epsilon_greedy_policy_fn if hasattr(self.model, "exploration_rate") else sac_like_policy_fn
+        if self.first_action == "uniform" and not isinstance(self.model.action_space, spaces.Discrete):
+            raise ValueError(f"first_action='uniform' needs a Discrete action space, got {self.model.action_space}")
         if self.n_steps > 1:
             if not hasattr(self.model, "gamma"):
                 raise ValueError("Imagined n-step returns need the algorithm's discount factor (its `gamma`)")
@@ -314,11 +326,15 @@ class ImaginationCallback(BaseCallback):
         obs = buffer.sample_real_obs(n).astype(np.float32)
         chunks: list[tuple[np.ndarray, ...]] = []
         n_terminated = 0
-        for _ in range(k):
+        for step in range(k):
             if len(obs) == 0:
                 break
             policy_obs = vec_normalize.normalize_obs(obs) if vec_normalize is not None else obs
             actions = act(th.as_tensor(policy_obs, device=self.model.device))
+            if step == 0 and self.first_action == "uniform":  # Dyna's backup of every action, not only the policy's
+                action_space = self.model.action_space
+                assert isinstance(action_space, spaces.Discrete)  # checked in _init_callback
+                actions = th.randint(int(action_space.n), actions.shape, device=actions.device)
             sample = dynamics_model.sample(th.as_tensor(obs, device=device), actions.to(device), propagation="random")
             next_obs = sample.next_obs.cpu().numpy()
             reward = sample.reward.cpu().numpy()

@@ -20,9 +20,16 @@ import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.callbacks import ImaginationCallback, ModelLearningCallback, rollout_length
+from sb3_mbrl.common.goal import (
+    GoalImaginationCallback,
+    goal_buffer_class,
+    is_goal_observation_space,
+    make_goal_dynamics_model,
+)
 from sb3_mbrl.common.model_settings import OFF_POLICY_RESERVED, resolve_model_fit_kwargs, resolve_model_kwargs
 from sb3_mbrl.common.model_state import ModelBasedState
 from sb3_mbrl.common.models import EnsembleDynamicsModel
@@ -60,9 +67,22 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
         n_steps: int,
         real_ratio: float,
         gamma: float = 0.99,
+        goal: bool = False,
     ) -> tuple[type[ReplayBuffer], dict[str, Any]]:
         """Check the host's buffer arguments and return the buffer class and kwargs (with ``real_ratio``, and
-        ``n_steps``/``gamma`` for n-step real rows)."""
+        ``n_steps``/``gamma`` for n-step real rows). ``goal``: the env is a goal env (HER's buffer, see
+        :mod:`sb3_mbrl.common.goal`)."""
+        if goal:
+            if check_n_steps(n_steps) > 1:
+                raise ValueError(f"{cls.__name__} on a goal env (HER) stores one-step rows: n_steps must be 1")
+            replay_buffer_kwargs = dict(replay_buffer_kwargs or {})
+            replay_buffer_kwargs.setdefault("real_ratio", real_ratio)
+            return goal_buffer_class(replay_buffer_class, cls.__name__), replay_buffer_kwargs
+        if replay_buffer_class is not None and issubclass(replay_buffer_class, HerReplayBuffer):
+            raise ValueError(
+                f"{cls.__name__}: {replay_buffer_class.__name__} relabels goals and needs a goal env, whose "
+                "observation space is a Dict with the keys observation, achieved_goal and desired_goal."
+            )
         if replay_buffer_class is None:
             replay_buffer_class = ModelAugmentedReplayBuffer
         if not issubclass(replay_buffer_class, ModelAugmentedReplayBuffer):
@@ -144,6 +164,9 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
             warnings.filterwarnings("ignore", message=r"`n_steps=\d+` is ignored because a custom")
             super()._setup_model()  # type: ignore[misc]
         self.model_based_state = ModelBasedState.of(self)  # load(): agents saved before it held the counters apart
+        if is_goal_observation_space(self.observation_space):  # type: ignore[attr-defined]
+            self._setup_goal_model()
+            return
         fn, learn_termination, source = resolve_termination(
             self.env, self._task_key, self.termination_fn, self.learn_termination  # type: ignore[attr-defined]
         )
@@ -168,6 +191,30 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
             reward_fn=BufferActionAdapter(self.reward_fn, self.action_space) if self.reward_fn is not None else None,  # type: ignore[attr-defined]
             device=self.device,  # type: ignore[attr-defined]
         )
+
+    def _setup_goal_model(self) -> None:
+        """The dynamics model of a goal env (:func:`~sb3_mbrl.common.goal.make_goal_dynamics_model`): it predicts
+        ``(observation, achieved_goal)``; rewards come from the env's ``compute_reward``, terminations from its
+        ``compute_terminated`` (if any) in :class:`~sb3_mbrl.common.goal.GoalImaginationCallback`."""
+        name = type(self).__name__
+        for arg in ("termination_fn", "reward_fn"):
+            if getattr(self, arg) is not None:
+                raise ValueError(
+                    f"{name} on a goal env takes rewards from the env's compute_reward and terminations from its "
+                    f"compute_terminated: remove {arg}."
+                )
+        if self.learn_termination:  # type: ignore[has-type]
+            raise ValueError(f"{name} on a goal env learns no termination head: remove learn_termination=True.")
+        self.learn_termination = False
+        if self.rollout_schedule is None or self.imagined_n_steps is None:
+            schedule, _ = self._auto_imagination(learned_termination=False)
+            self.rollout_schedule = self.rollout_schedule or tuple(schedule)
+            self.imagined_n_steps = 1
+        if self.imagined_n_steps != 1:
+            raise ValueError(f"{name} on a goal env imagines one-step rows (HER's): imagined_n_steps must be 1.")
+        self.termination_source = "the goal env (compute_reward for rewards; rollouts end by length)"
+        space, action_space = self.observation_space, self.action_space  # type: ignore[attr-defined]
+        self.dynamics_model = make_goal_dynamics_model(space, action_space, **self.model_kwargs, device=self.device)  # type: ignore[attr-defined]
 
     def _auto_imagination(self, learned_termination: bool) -> tuple[tuple[float, ...], int]:
         """``(rollout_schedule, imagined_n_steps)`` for the arguments left to None (MBPO's: one-step rows)."""
@@ -205,7 +252,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
             ),
             # 2. after each fit: branch `rollouts_per_step * (steps since the last fit)` rollouts of length k(epoch)
             #    from real states with the current policy (epsilon-greedy for DQN-like hosts)
-            ImaginationCallback(
+            (GoalImaginationCallback if is_goal_observation_space(self.observation_space) else ImaginationCallback)(  # type: ignore[attr-defined]
                 rollouts_per_step=self.rollouts_per_step,
                 rollout_schedule=self.rollout_schedule,
                 epoch_length=self.epoch_length,

@@ -1,17 +1,20 @@
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
 import torch as th
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.dqn import DQN
 from stable_baselines3.dqn.policies import DQNPolicy, MlpPolicy
 
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
+from sb3_mbrl.common.callbacks import ImaginationCallback, epsilon_greedy_policy_fn
 from sb3_mbrl.common.model_based import ModelBasedMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import check_model_based_spaces
@@ -125,6 +128,12 @@ class DynaDQN(ModelBasedMixin, DQN):
         terminations come from a function (the task's known one or ``termination_fn``), 1 where they come from the
         learned head: multi-step rows compound the head's errors (on CartPole with the learned head, 5-step rows
         solved neither of two seeds in 50k steps, one-step rows 4 of 5)
+    :param imagined_first_action: ``"policy"``: imagined rollouts follow the epsilon-greedy policy from their first
+        step; ``"uniform"``: their first action is uniformly random (the later ones the policy's), so that the
+        imagined rows value every action of the real start states, not only the greedy one
+    :param imagined_exploration_rate: epsilon of the epsilon-greedy policy that the imagined rollouts follow (None:
+        the agent's current ``exploration_rate``, i.e. the behaviour policy's); e.g. ``exploration_final_eps`` makes
+        the imagined n-step returns those of the near-greedy policy DQN is learning rather than of the exploring one
     :param verbose: Verbosity level: 0 for no output, 1 for info messages (model fits), 2 for debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.
@@ -175,6 +184,8 @@ class DynaDQN(ModelBasedMixin, DQN):
         reward_fn: RewardFn | str | None = None,
         learn_termination: bool | None = None,
         imagined_n_steps: int | None = None,
+        imagined_first_action: str = "policy",
+        imagined_exploration_rate: float | None = None,
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
@@ -207,8 +218,25 @@ class DynaDQN(ModelBasedMixin, DQN):
             imagined_n_steps=imagined_n_steps, model_defaults=self.MODEL_DEFAULTS,
             model_fit_defaults=self.MODEL_FIT_DEFAULTS,
         )
+        if imagined_first_action not in ("policy", "uniform"):
+            raise ValueError(f"DynaDQN: imagined_first_action must be 'policy' or 'uniform', got {imagined_first_action!r}")
+        self.imagined_first_action = imagined_first_action
+        if imagined_exploration_rate is not None and not 0.0 <= imagined_exploration_rate <= 1.0:
+            raise ValueError(f"DynaDQN: imagined_exploration_rate must be in [0, 1] or None, got {imagined_exploration_rate}")
+        self.imagined_exploration_rate = imagined_exploration_rate
         if _init_setup_model:
             self._setup_model()
+
+    def model_callbacks(self) -> list[BaseCallback]:
+        """ModelBasedMixin's schedule, with the imagination's first action and epsilon set by ``imagined_first_action``
+        and ``imagined_exploration_rate``."""
+        callbacks = super().model_callbacks()
+        for callback in callbacks:
+            if isinstance(callback, ImaginationCallback):
+                callback.first_action = self.imagined_first_action
+                if self.imagined_exploration_rate is not None:
+                    callback.policy_fn = functools.partial(epsilon_greedy_policy_fn, epsilon=self.imagined_exploration_rate)
+        return callbacks
 
     def _auto_imagination(self, learned_termination: bool) -> tuple[tuple[float, ...], int]:
         """5-step rollouts with 5-step returns where terminations are exact, one-step rows where they are learned."""

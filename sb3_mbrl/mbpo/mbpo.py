@@ -10,13 +10,14 @@ from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.sac import SAC
-from stable_baselines3.sac.policies import MlpPolicy, SACPolicy
+from stable_baselines3.sac.policies import MultiInputPolicy, SACPolicy
 
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
+from sb3_mbrl.common.goal import check_goal_env
 from sb3_mbrl.common.model_based import ModelBasedMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import check_model_based_spaces
-from sb3_mbrl.mbpo.policies import EnsembleCriticSACPolicy
+from sb3_mbrl.mbpo.policies import EnsembleCriticSACPolicy, MlpPolicy
 
 SelfMBPO = TypeVar("SelfMBPO", bound="MBPO")
 
@@ -47,7 +48,10 @@ class MBPO(ModelBasedMixin, SAC):
     InvertedPendulum setting; half the CPU of 20). ``learning_starts=1000`` random steps (the paper's 5000 is
     for MuJoCo locomotion). The MuJoCo entries of the rl-zoo YAML file keep the paper's settings.
 
-    :param policy: The policy model to use: ``MlpPolicy`` (SAC's) or ``EnsembleCriticPolicy`` (its critics batched)
+    :param policy: The policy model to use: ``MlpPolicy`` (SAC's networks and updates, bit for bit, in less CPU time:
+        :class:`~sb3_mbrl.mbpo.policies.FastSACPolicy`) or ``EnsembleCriticPolicy`` (its critics batched);
+        ``MultiInputPolicy`` for a goal env (Dict observations with ``observation``, ``achieved_goal``,
+        ``desired_goal``: Hindsight Experience Replay with imagined goal rollouts, :mod:`sb3_mbrl.common.goal`)
     :param env: The environment to learn from (if registered in Gym, can be str)
     :param learning_rate: learning rate for adam optimizer of the agent (actor, critics, entropy coefficient)
     :param buffer_size: size of the real replay buffer
@@ -61,7 +65,10 @@ class MBPO(ModelBasedMixin, SAC):
     :param gradient_steps: SAC gradient steps after each rollout (10 per env step; the MBPO paper: 10 for
         InvertedPendulum, 20-40 for locomotion; -1: as many as steps)
     :param action_noise: the action noise type (None by default)
-    :param replay_buffer_class: a subclass of :class:`ModelAugmentedReplayBuffer` (default: that class)
+    :param replay_buffer_class: a subclass of :class:`ModelAugmentedReplayBuffer` (default: that class); on a goal
+        env SB3's ``HerReplayBuffer`` or a subclass of
+        :class:`~sb3_mbrl.common.goal.GoalModelAugmentedReplayBuffer` (default: that class, which is a
+        ``HerReplayBuffer``: ``replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future")``)
     :param replay_buffer_kwargs: keyword arguments of the replay buffer
     :param optimize_memory_usage: not supported (must be False)
     :param n_steps: n-step returns over the real rows (SB3's ``NStepReplayBuffer`` computation, done by
@@ -116,10 +123,12 @@ class MBPO(ModelBasedMixin, SAC):
     :param _init_setup_model: Whether or not to build the network at the creation of the instance
     """
 
-    # image (CnnPolicy) and Dict (MultiInputPolicy) observations cannot pass MBPO's flat-Box check: not offered
+    # image observations (CnnPolicy) cannot pass MBPO's flat-Box check: not offered; MultiInputPolicy is for goal
+    # envs (Dict observation, achieved_goal, desired_goal: HER, sb3_mbrl/common/goal.py)
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
         "EnsembleCriticPolicy": EnsembleCriticSACPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
     }
     # model_kwargs / model_fit_kwargs defaults (a user's keys are merged over them) over the model's and the fit's own
     # defaults (MBPO's): a deterministic ensemble, and fits of at least 500 steps (benchmarks/README.md, "MBPO stability")
@@ -171,12 +180,16 @@ class MBPO(ModelBasedMixin, SAC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
+        goal = False
         if env is not None:
             # make the env here so that a wrong space gets our error, not SAC's assertion or a later failure
             env = maybe_make_env(env, verbose)
-            check_model_based_spaces(env.observation_space, env.action_space, "MBPO", kind="continuous")
+            # a goal env (Dict observation, achieved_goal, desired_goal): HER + imagined goal rollouts (common/goal.py)
+            goal = check_goal_env(env, "MBPO", policy)
+            if not goal:
+                check_model_based_spaces(env.observation_space, env.action_space, "MBPO", kind="continuous")
         replay_buffer_class, replay_buffer_kwargs = self._model_based_buffer_args(
-            replay_buffer_class, replay_buffer_kwargs, n_steps, real_ratio, gamma
+            replay_buffer_class, replay_buffer_kwargs, n_steps, real_ratio, gamma, goal=goal
         )
         super().__init__(
             policy,

@@ -1,5 +1,6 @@
 """
-SAC policies for MBPO: SAC's own, plus one whose critics are a single batched ensemble.
+SAC policies for MBPO: SAC's own networks with cheaper updates (``MlpPolicy``, :class:`FastSACPolicy`: the same
+updates bit for bit), plus one whose critics are a single batched ensemble.
 
 MBPO runs many critic updates per env step (20 in the paper), and SB3's ``ContinuousCritic`` evaluates its
 Q-networks one after another. :class:`EnsembleContinuousCritic` holds the ``n_critics`` Q-networks as one
@@ -18,10 +19,13 @@ from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-from stable_baselines3.sac.policies import MlpPolicy, SACPolicy
 from torch import nn
 
 from sb3_mbrl.common.models.ensemble import EnsembleLinear
+from sb3_mbrl.common.sac_speed import FastSACPolicy
+
+# MBPO's "MlpPolicy": SAC's MlpPolicy with cheaper updates, bit-identical to it (sb3_mbrl.common.sac_speed)
+MlpPolicy = FastSACPolicy
 
 
 class EnsembleContinuousCritic(BaseModel):
@@ -98,9 +102,10 @@ class EnsembleContinuousCritic(BaseModel):
         return self._q_values(th.cat([features, actions], dim=1), th.tensor([0], device=obs.device))[0]
 
 
-class EnsembleCriticSACPolicy(SACPolicy):
+class EnsembleCriticSACPolicy(FastSACPolicy):
     """
-    SAC's MlpPolicy with the critics held as one batched :class:`EnsembleContinuousCritic`.
+    SAC's MlpPolicy with the critics held as one batched :class:`EnsembleContinuousCritic` (and the actor of
+    :class:`FastSACPolicy`).
 
     Takes SAC's ``MlpPolicy`` arguments (``net_arch``, ``n_critics``, ...) and:
 
@@ -122,4 +127,4 @@ class EnsembleCriticSACPolicy(SACPolicy):
         return EnsembleContinuousCritic(**critic_kwargs, layer_norm=self.critic_layer_norm).to(self.device)
 
 
-__all__ = ["EnsembleContinuousCritic", "EnsembleCriticSACPolicy", "MlpPolicy"]
+__all__ = ["EnsembleContinuousCritic", "EnsembleCriticSACPolicy", "FastSACPolicy", "MlpPolicy"]

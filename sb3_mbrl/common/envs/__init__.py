@@ -2,6 +2,7 @@
 
 from sb3_mbrl.common.envs.cartpole import register_cartpole_envs
 from sb3_mbrl.common.envs.combination_lock import CombinationLockEnv, register_combination_lock
+from sb3_mbrl.common.envs.goal_point import GoalPointReachEnv, register_goal_point_env
 from sb3_mbrl.common.envs.mazes import BlockingMaze, DynaMaze, GridMaze, ShortcutMaze, register_mazes
 from sb3_mbrl.common.envs.model_env import ModelEnv, ModelVecEnv, make_start_state_sampler, start_states_from_env
 from sb3_mbrl.common.envs.wrappers import (
@@ -14,6 +15,7 @@ from sb3_mbrl.common.envs.wrappers import (
 register_cartpole_envs()
 register_combination_lock()
 register_mazes()
+register_goal_point_env()
 
 __all__ = [
     "ActionHistoryObservation",
@@ -21,6 +23,7 @@ __all__ = [
     "CombinationLockEnv",
     "DynaMaze",
     "FlattenDictObservation",
+    "GoalPointReachEnv",
     "GridMaze",
     "HistoryObservation",
     "MaskVelocityObservation",
@@ -30,6 +33,7 @@ __all__ = [
     "make_start_state_sampler",
     "register_cartpole_envs",
     "register_combination_lock",
+    "register_goal_point_env",
     "register_mazes",
     "start_states_from_env",
 ]

@@ -1,0 +1,260 @@
+"""
+Dreamer's networks as a Stable-Baselines3 policy: the world model (MLP encoder and decoder of symlog observations, the
+RSSM, the two-hot reward head, the continuation head), the actor and the critic (with its slow EMA copy), their three
+optimisers, and acting with the latent state carried across ``predict`` calls as SB3's recurrent policies do.
+
+Paper: https://arxiv.org/abs/2301.04104 (Hafner et al., *Mastering Diverse Domains through World Models*, DreamerV3).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+from torch.distributions import Categorical, Normal
+
+from sb3_mbrl.common.latent import RSSM, RSSMState, TwoHot, mlp, symlog, zero_last_layer
+
+#: the recurrent state carried by :meth:`DreamerPolicy.predict`: ``(deter, stoch, previous action)``, one row per env
+DreamerState = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+#: bounds of the actor's standard deviation for Box actions (DreamerV3's bounded normal)
+MIN_STD, MAX_STD = 0.1, 1.0
+
+
+class DreamerPolicy(BasePolicy):
+    """
+    Dreamer's world model, actor and critic (DreamerV3, https://arxiv.org/abs/2301.04104), small MLPs with LayerNorm
+    and SiLU.
+
+    - world model: ``e_t = enc(symlog o_t)``, the :class:`~sb3_mbrl.common.latent.RSSM` over ``(e_t, a_{t-1})``, and
+      from the model state ``s_t = [h_t, z_t]`` the decoder of ``symlog o_t``, the reward (two-hot on a symlog grid)
+      and the continuation probability ``1 - terminal``;
+    - actor ``pi(a | s)``: for Box actions a normal with mean ``tanh(.)`` and standard deviation in ``[0.1, 1]``,
+      sampled and clipped to ``[-1, 1]``, then rescaled to the bounds; for Discrete actions a categorical mixed with 1 %
+      of the uniform distribution, the action fed to the model one-hot;
+    - critic ``v(s)`` (two-hot on the symlog grid) and its slow copy, an EMA of its weights.
+
+    ``predict(obs, state, episode_start)`` carries the latent state: ``state`` is what the previous call returned
+    (``(deter, stoch, previous action)``, arrays with one row per env; None: every env starts an episode) and
+    ``episode_start`` resets the rows where an episode starts, as sb3-contrib's ``RecurrentPPO`` does.
+    ``deterministic=True`` takes the posterior's most likely latents and the actor's mode.
+
+    :param observation_space: the env's observation space (a flat Box)
+    :param action_space: the env's action space (bounded Box or Discrete)
+    :param lr_schedule: the world model's learning-rate schedule (its value at progress 1 sets Adam's rate)
+    :param actor_lr: Adam's learning rate of the actor
+    :param critic_lr: Adam's learning rate of the critic
+    :param net_arch: hidden layer sizes of the encoder, the decoder, the heads, the actor and the critic
+    :param deter_dim: size of the RSSM's GRU state
+    :param n_latents: number of categorical latents of the RSSM
+    :param n_classes: classes per latent
+    :param rssm_hidden_dim: width of the RSSM's hidden layers
+    :param embed_dim: size of the observation embedding
+    :param unimix: uniform mixture of the latents' and the Discrete actor's categoricals (DreamerV3: 1 %)
+    :param n_bins: bins of the two-hot reward and critic heads (DreamerV3: 255)
+    :param adam_eps: Adam's epsilon of the three optimisers
+    """
+
+    return_low: th.Tensor
+    return_high: th.Tensor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        actor_lr: float = 3e-4,
+        critic_lr: float = 3e-4,
+        net_arch: Sequence[int] = (64, 64),
+        deter_dim: int = 64,
+        n_latents: int = 8,
+        n_classes: int = 8,
+        rssm_hidden_dim: int = 64,
+        embed_dim: int = 32,
+        unimix: float = 0.01,
+        n_bins: int = 255,
+        adam_eps: float = 1e-6,
+    ) -> None:
+        super().__init__(observation_space, action_space, squash_output=False)
+        assert observation_space.shape is not None
+        self.actor_lr, self.critic_lr = float(actor_lr), float(critic_lr)
+        self.net_arch = list(net_arch)
+        self.deter_dim, self.n_latents, self.n_classes = int(deter_dim), int(n_latents), int(n_classes)
+        self.rssm_hidden_dim, self.embed_dim = int(rssm_hidden_dim), int(embed_dim)
+        self.unimix, self.n_bins, self.adam_eps = float(unimix), int(n_bins), float(adam_eps)
+        self.obs_dim = int(np.prod(observation_space.shape))
+        self.discrete = isinstance(action_space, spaces.Discrete)
+        if isinstance(action_space, spaces.Discrete):
+            self.action_dim = int(action_space.n)
+        else:
+            assert isinstance(action_space, spaces.Box)
+            self.action_dim = int(np.prod(action_space.shape))
+
+        # world model
+        self.encoder = mlp(self.obs_dim, self.net_arch, self.embed_dim)
+        self.rssm = RSSM(
+            self.embed_dim, self.action_dim, self.deter_dim, self.n_latents, self.n_classes, self.rssm_hidden_dim, self.unimix
+        )
+        feat = self.rssm.feature_dim
+        self.decoder = mlp(feat, self.net_arch, self.obs_dim)
+        self.reward_head = mlp(feat, self.net_arch, self.n_bins)
+        self.cont_head = mlp(feat, self.net_arch, 1)
+        self.two_hot = TwoHot(self.n_bins)
+        zero_last_layer(self.reward_head)
+        # actor and critic
+        self.actor = mlp(feat, self.net_arch, self.action_dim if self.discrete else 2 * self.action_dim)
+        self.critic = mlp(feat, self.net_arch, self.n_bins)
+        zero_last_layer(self.critic)
+        self.slow_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        # percentile-range statistics of the imagined returns (their EMA), saved with the parameters
+        self.register_buffer("return_low", th.zeros(()))
+        self.register_buffer("return_high", th.zeros(()))
+
+        self.model_optimizer = th.optim.Adam(self.world_model_parameters(), lr=lr_schedule(1), eps=self.adam_eps)
+        self.actor_optimizer = th.optim.Adam(self.actor.parameters(), lr=self.actor_lr, eps=self.adam_eps)
+        self.critic_optimizer = th.optim.Adam(self.critic.parameters(), lr=self.critic_lr, eps=self.adam_eps)
+
+    def world_model_parameters(self) -> list[nn.Parameter]:
+        """The parameters the world-model loss trains (encoder, RSSM, decoder, reward and continuation heads)."""
+        modules = (self.encoder, self.rssm, self.decoder, self.reward_head, self.cont_head)
+        return [p for module in modules for p in module.parameters()]
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            actor_lr=self.actor_lr,
+            critic_lr=self.critic_lr,
+            net_arch=self.net_arch,
+            deter_dim=self.deter_dim,
+            n_latents=self.n_latents,
+            n_classes=self.n_classes,
+            rssm_hidden_dim=self.rssm_hidden_dim,
+            embed_dim=self.embed_dim,
+            unimix=self.unimix,
+            n_bins=self.n_bins,
+            adam_eps=self.adam_eps,
+            lr_schedule=self._dummy_schedule,
+        )
+        return data
+
+    # ------------------------------------------------------------------ networks
+
+    def embed(self, obs: th.Tensor) -> th.Tensor:
+        """The encoder on ``symlog`` observations (any leading shape, flat observations last)."""
+        return self.encoder(symlog(obs.float()))
+
+    def actor_dist(self, features: th.Tensor) -> Categorical | Normal:
+        """``pi(. | s)``: a categorical with 1 % uniform mixture, or a normal with mean in [-1, 1] (see the class)."""
+        out = self.actor(features)
+        if self.discrete:
+            probs = (1.0 - self.unimix) * th.softmax(out, dim=-1) + self.unimix / self.action_dim
+            return Categorical(probs=probs)
+        mean, std = out.chunk(2, dim=-1)
+        return Normal(th.tanh(mean), (MAX_STD - MIN_STD) * th.sigmoid(std + 2.0) + MIN_STD)
+
+    def act(self, features: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor]:
+        """
+        An action of the actor for model states ``features``.
+
+        :return: ``(model action, env action)``: the vector fed to the RSSM (one-hot for Discrete actions, in
+            [-1, 1] for Box), and the action for the env (the index; the vector rescaled to the bounds)
+        """
+        dist = self.actor_dist(features)
+        if self.discrete:
+            assert isinstance(dist, Categorical)
+            index = dist.probs.argmax(-1) if deterministic else dist.sample()
+            return nn.functional.one_hot(index, self.action_dim).float(), index
+        assert isinstance(dist, Normal) and isinstance(self.action_space, spaces.Box)
+        action = (dist.mean if deterministic else dist.sample()).clamp(-1.0, 1.0)
+        low = th.as_tensor(self.action_space.low, device=action.device).reshape(-1)
+        high = th.as_tensor(self.action_space.high, device=action.device).reshape(-1)
+        env_action = low + (action + 1.0) * 0.5 * (high - low)
+        return action, env_action.reshape(-1, *self.action_space.shape)
+
+    def initial_state(self, n_envs: int) -> DreamerState:
+        """The recurrent state before an episode's first observation, for ``n_envs`` envs."""
+        return (
+            np.zeros((n_envs, self.deter_dim), dtype=np.float32),
+            np.zeros((n_envs, self.rssm.stoch_dim), dtype=np.float32),
+            np.zeros((n_envs, self.action_dim), dtype=np.float32),
+        )
+
+    def step(
+        self, obs: th.Tensor, state: DreamerState, episode_start: np.ndarray, deterministic: bool = False
+    ) -> tuple[th.Tensor, DreamerState]:
+        """
+        Filter one observation per env into the latent state and act on it.
+
+        :param obs: ``(n_envs, obs_dim)``
+        :param state: the state returned by the previous step
+        :param episode_start: ``(n_envs,)``, True where ``obs`` is an episode's first observation (the state is reset)
+        :param deterministic: the posterior's mode and the actor's mode
+        :return: the env actions and the new state
+        """
+        keep = th.as_tensor(1.0 - np.asarray(episode_start, dtype=np.float32), device=self.device).reshape(-1, 1)
+        deter, stoch, prev_action = (th.as_tensor(x, dtype=th.float32, device=self.device) * keep for x in state)
+        latent, _, _ = self.rssm.obs_step(
+            RSSMState(deter, stoch), prev_action, self.embed(obs.reshape(len(obs), -1)), deterministic
+        )
+        action, env_action = self.act(self.rssm.features(latent), deterministic)
+        new_state = (latent.deter.cpu().numpy(), latent.stoch.cpu().numpy(), action.cpu().numpy())
+        return env_action, new_state
+
+    # ------------------------------------------------------------------ SB3 surface
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        """Act from a fresh episode start (no memory); :meth:`predict` carries the latent state."""
+        assert isinstance(observation, th.Tensor)
+        n_envs = len(observation)
+        return self.step(observation, self.initial_state(n_envs), np.ones(n_envs, dtype=bool), deterministic)[0]
+
+    def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """
+        The actions for a batch of observations (or one), carrying the latent state between calls.
+
+        :param observation: the observations (one, or one per env)
+        :param state: the state returned by the previous call (None: every env starts an episode)
+        :param episode_start: True where an episode starts (the env's ``dones`` of the previous step); None: no env
+            starts one (except with ``state=None``)
+        :param deterministic: the posterior's and the actor's modes instead of samples
+        :return: the actions and the next state
+        """
+        self.set_training_mode(False)
+        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
+        assert isinstance(obs_tensor, th.Tensor)
+        n_envs = len(obs_tensor)
+        if state is None:
+            state = self.initial_state(n_envs)
+            episode_start = np.ones(n_envs, dtype=bool)
+        if episode_start is None:
+            episode_start = np.zeros(n_envs, dtype=bool)
+        if len(state) != 3 or any(len(x) != n_envs for x in state):
+            raise ValueError(
+                f"Dreamer's state is the (deter, stoch, previous action) tuple that predict() returned, one row per "
+                f"env ({n_envs} here); got {len(state)} arrays of lengths {[len(x) for x in state]}"
+            )
+        with th.no_grad():
+            actions, new_state = self.step(
+                obs_tensor, (state[0], state[1], state[2]), np.asarray(episode_start).reshape(-1), deterministic
+            )
+        out = actions.cpu().numpy()
+        if not vectorized_env:
+            out = out.squeeze(axis=0)
+        return out, new_state
