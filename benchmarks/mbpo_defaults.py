@@ -18,6 +18,10 @@ Usage::
     # an ablation of MBPO against the same SAC runs
     OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py --algos mbpo --override '{"learning_starts": 250}' --tag ls250
     python benchmarks/mbpo_defaults.py --report --tag ls250 --baseline-tag v1
+    # the long-horizon stability targets (InvertedPendulum to 10k, Pendulum to 6k), with the diagnostics logged
+    OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py --algos mbpo --envs InvertedPendulum-v5 Pendulum-v1 \
+        --budget InvertedPendulum-v5=10000 Pendulum-v1=6000 --diagnostics --tag long
+    python benchmarks/mbpo_defaults.py --report --tag long --baseline-tag v1
 
 Each (task, algorithm, seed) is one process writing ``results/mbpo_defaults/<tag>/<env>/<algo>_seed<k>.json``;
 ``--report`` writes ``results/mbpo_defaults_<tag>.json`` and ``.png``.
@@ -36,7 +40,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from mbpo_benchmark import first_at, machine  # the same results format as the MBPO-vs-SAC benchmark
+from mbpo_benchmark import diagnose_runs, first_at, machine  # the same results format as the MBPO-vs-SAC benchmark
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -51,6 +55,11 @@ TASKS: dict[str, int] = {
     "BallBeam-v0": 2000,
 }
 SAC_FACTOR = 5
+# the issue's absolute targets for two tasks: (threshold, reached by step, floor never crossed afterwards)
+TARGETS: dict[str, tuple[float, int, float]] = {
+    "InvertedPendulum-v5": (950.0, 3000, 900.0),
+    "Pendulum-v1": (-200.0, 2000, -250.0),
+}
 # rl-zoo3's sac.yml has Pendulum-v1 (lr 1e-3); the others have no zoo entry: lr 1e-3 (SB3 defaults otherwise)
 SAC_KWARGS: dict[str, dict] = {env_id: dict(learning_rate=1e-3) for env_id in TASKS}
 
@@ -83,17 +92,18 @@ def random_return(env_id: str, episodes: int = 20) -> float:
     return float(np.mean(total))
 
 
-def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overrides: dict) -> None:
+def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overrides: dict, steps: int,
+            diagnostics: bool = False) -> None:
     import gymnasium as gym
     import torch as th
     from stable_baselines3 import SAC
     from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.logger import configure
 
-    from sb3_mbrl import MBPO
+    from sb3_mbrl import MBPO, DiagnosticsCallback
 
     th.set_num_threads(1)
     warnings.filterwarnings("ignore", message=r".*before learning_starts")  # the first evaluations come before it
-    steps = TASKS[env_id] * (SAC_FACTOR if algo == "sac" else 1)
     if algo == "mbpo":
         kwargs = {**user_kwargs(env_id), **overrides}
         model = MBPO("MlpPolicy", env_id, seed=seed, **kwargs)
@@ -105,15 +115,23 @@ def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overr
         kwargs = dict(SAC_KWARGS[env_id])
         model = SAC("MlpPolicy", env_id, seed=seed, **kwargs)
         settings = kwargs
+    callback = None
+    if diagnostics:  # the SB3 logger's rows (diagnostics/*, model/*, train/*) in <run>/progress.csv
+        model.set_logger(configure(str(out.with_suffix("")), ["csv"]))
+        callback = DiagnosticsCallback(diagnostics_freq=eval_every, seed=seed)
     eval_env = gym.make(env_id)
     eval_env.reset(seed=10_000 + seed)
-    curve, cpu = [], []
+    curve, cpu, episodes = [], [], []
     start, cpu_start = time.perf_counter(), time.process_time()
     while model.num_timesteps < steps:
-        model.learn(eval_every, reset_num_timesteps=model.num_timesteps == 0)
-        returns, _ = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True, warn=False,
-                                     return_episode_rewards=True)
+        model.learn(eval_every, reset_num_timesteps=model.num_timesteps == 0, callback=callback)
+        returns, lengths = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True, warn=False,
+                                           return_episode_rewards=True)
         curve.append([model.num_timesteps, float(np.mean(returns)), float(np.std(returns))])
+        if diagnostics:  # rl-zoo3's evaluations.npz next to progress.csv: `sb3-mbrl plot diagnose <run>` draws both
+            episodes.append((returns, lengths))
+            np.savez(out.with_suffix("") / "evaluations.npz", timesteps=np.array([c[0] for c in curve]),
+                     results=np.array([r for r, _ in episodes]), ep_lengths=np.array([n for _, n in episodes]))
         cpu.append(time.process_time() - cpu_start)
         print(f"{env_id} {algo} seed {seed} step {model.num_timesteps}: {curve[-1][1]:.1f} "
               f"({time.perf_counter() - start:.0f} s)", flush=True)
@@ -146,7 +164,8 @@ def report(tag: str, command: str, baseline_tag: str | None = None) -> None:
         low = random_return(env_id)
         sac_final = float(np.median([np.mean([c[1] for c in r["curve"][-3:]]) for r in by_algo["sac"]])) \
             if by_algo["sac"] else None
-        entry: dict = {"random_return": low, "sac_final": sac_final, "mbpo_budget": TASKS[env_id], "algos": {}}
+        budget = max((r["curve"][-1][0] for r in by_algo["mbpo"]), default=TASKS[env_id])
+        entry: dict = {"random_return": low, "sac_final": sac_final, "mbpo_budget": budget, "algos": {}}
         if sac_final is not None:
             span = sac_final - low
             level = low + 0.9 * span
@@ -165,6 +184,13 @@ def report(tag: str, command: str, baseline_tag: str | None = None) -> None:
                         after = [m for s, m, _ in curve if s >= first]
                         peak_fall = max(max(after[: i + 1]) - m for i, m in enumerate(after))
                         e["largest_fall_after_level_frac"] = float(peak_fall / span) if span > 0 else None
+                if env_id in TARGETS:  # the issue's absolute target: reached by a step, never below a floor after
+                    threshold, by, floor = TARGETS[env_id]
+                    first_t = first_at(curve, threshold)
+                    after_t = [m for s, m, _ in curve if first_t is not None and s >= first_t]
+                    e["first_at_target"] = first_t
+                    e["min_after_target"] = min(after_t) if after_t else None
+                    e["target_met"] = bool(first_t is not None and first_t <= by and min(after_t) >= floor)
                 per_seed[r["seed"]] = e
                 c = np.array(curve)
                 ax.plot(c[:, 0], c[:, 1], color=color, alpha=0.35, lw=1)
@@ -182,7 +208,6 @@ def report(tag: str, command: str, baseline_tag: str | None = None) -> None:
             summary["machine"] = by_algo[algo][0]["machine"]
         if "mbpo" in entry["algos"] and "sac" in entry["algos"]:
             # the same budget: MBPO's final evaluation against SAC's evaluation at MBPO's last step
-            budget = TASKS[env_id]
             sac_same = [m for r in by_algo["sac"] for st, m, _ in r["curve"] if st == budget]
             entry["mbpo_final_median"] = float(np.median([r["curve"][-1][1] for r in by_algo["mbpo"]]))
             entry["sac_at_mbpo_budget_median"] = float(np.median(sac_same)) if sac_same else None
@@ -192,12 +217,18 @@ def report(tag: str, command: str, baseline_tag: str | None = None) -> None:
             falls = [e.get("largest_fall_after_level_frac") for e in entry["algos"]["mbpo"]["per_seed"].values()]
             entry["mbpo_max_fall_frac"] = max((f for f in falls if f is not None), default=None)
             ax.axhline(level, color="gray", ls="--", lw=1)
-        ax.axvline(TASKS[env_id], color="tab:blue", ls=":", lw=1)
+        ax.axvline(budget, color="tab:blue", ls=":", lw=1)
+        if env_id in TARGETS and "mbpo" in entry["algos"]:
+            seeds = entry["algos"]["mbpo"]["per_seed"].values()
+            entry["target"] = dict(zip(("threshold", "by_step", "floor"), TARGETS[env_id], strict=True))
+            entry["target_seeds_met"] = sum(e["target_met"] for e in seeds)
+            ax.axhline(TARGETS[env_id][2], color="tab:red", ls=":", lw=1)
         ax.set_xscale("log")
         ax.set_title(env_id, fontsize=10)
         ax.set_xlabel("env steps (log)")
         ax.legend(fontsize=8)
         summary["tasks"][env_id] = entry
+        diagnose_runs(folder / env_id, by_algo["mbpo"])  # diagnostics.png of the runs logged with --diagnostics
     for ax in list(axes.flat)[len(envs):]:
         ax.axis("off")
     fig.suptitle(f"MBPO class defaults vs SAC (lr 1e-3) at {SAC_FACTOR}x the steps [{tag}]")
@@ -206,6 +237,8 @@ def report(tag: str, command: str, baseline_tag: str | None = None) -> None:
     (RESULTS / f"mbpo_defaults_{tag}.json").write_text(json.dumps(summary, indent=1))
     for env_id, e in summary["tasks"].items():
         print(env_id, {k: v for k, v in e.items() if k != "algos"},
+              {s: (v.get("first_at_target"), v.get("min_after_target")) for s, v in
+               e["algos"].get("mbpo", {}).get("per_seed", {}).items()} if env_id in TARGETS else "",
               {a: (v["median_first_at_level"], v["seeds_reaching_level"]) for a, v in e["algos"].items()})
 
 
@@ -221,6 +254,10 @@ def main() -> None:
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--baseline-tag", default=None,
                         help="with --report: take SAC's runs from this tag (an MBPO ablation run with --algos mbpo)")
+    parser.add_argument("--budget", nargs="+", default=[], metavar="ENV=STEPS",
+                        help="MBPO's budget for these tasks instead of TASKS' (SAC: 5x it)")
+    parser.add_argument("--diagnostics", action="store_true",
+                        help="log DiagnosticsCallback every --eval-every steps to <results>/<algo>_seed<k>/progress.csv")
     parser.add_argument("--_run", nargs=3, metavar=("ENV", "ALGO", "SEED"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     sys.path.insert(0, str(HERE))
@@ -228,6 +265,12 @@ def main() -> None:
 
     custom_envs.register_custom_envs()
     command = "OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py " + " ".join(sys.argv[1:])
+    budgets = dict(TASKS)
+    for item in args.budget:
+        env_id, _, steps = item.partition("=")
+        if env_id not in TASKS or not steps.isdigit():
+            parser.error(f"--budget {item!r}: expected ENV=STEPS with ENV one of {list(TASKS)}")
+        budgets[env_id] = int(steps)
     if args.report:
         report(args.tag, command, args.baseline_tag)
         return
@@ -235,11 +278,13 @@ def main() -> None:
         env_id, algo, seed = args._run[0], args._run[1], int(args._run[2])
         folder = RESULTS / "mbpo_defaults" / args.tag / env_id
         folder.mkdir(parents=True, exist_ok=True)
-        run_one(env_id, algo, seed, args.eval_every, folder / f"{algo}_seed{seed}.json", json.loads(args.override))
+        steps = budgets[env_id] * (SAC_FACTOR if algo == "sac" else 1)
+        run_one(env_id, algo, seed, args.eval_every, folder / f"{algo}_seed{seed}.json", json.loads(args.override),
+                steps, args.diagnostics)
         return
     # the longest runs first, so that the last ones to finish are short
     jobs = sorted(((e, a, s) for s in args.seeds for e in args.envs for a in args.algos),
-                  key=lambda j: (j[2], j[1] != "mbpo", -TASKS[j[0]]))
+                  key=lambda j: (j[2], j[1] != "mbpo", -budgets[j[0]]))
     running: list[subprocess.Popen] = []
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for env_id, algo, seed in jobs:
@@ -248,6 +293,8 @@ def main() -> None:
             time.sleep(1)
         cmd = [sys.executable, __file__, "--eval-every", str(args.eval_every), "--override", args.override,
                "--tag", args.tag, "--_run", env_id, algo, str(seed)]
+        cmd += ["--budget", *args.budget] if args.budget else []
+        cmd += ["--diagnostics"] if args.diagnostics else []
         running.append(subprocess.Popen(cmd, env=env))
     for p in running:
         p.wait()

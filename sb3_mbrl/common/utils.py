@@ -1,17 +1,23 @@
 """
 Helpers shared by the model-based algorithms: task lookup on VecEnvs, termination resolution, the checks of
-supported spaces (at construction) and of finite training data (at collection).
+supported spaces (at construction) and of finite training data (at collection), and the rollout/time log rows.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any, cast
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.utils import safe_mean
 from stable_baselines3.common.vec_env import VecEnv
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_mbrl.common import tasks
 
@@ -297,3 +303,26 @@ def with_fused_adam(policy_kwargs: dict[str, Any] | None, device: th.device | st
     optimizer_kwargs["fused"] = True
     kwargs["optimizer_kwargs"] = optimizer_kwargs
     return kwargs
+
+
+def dump_rollout_logs(model: BaseAlgorithm, extra: Mapping[str, Any] | None = None) -> None:
+    """
+    Record the rows SB3's off-policy algorithms log after each episode (``time/episodes``,
+    ``rollout/ep_rew_mean``, ``rollout/ep_len_mean``, ``time/fps``, ``time/time_elapsed``,
+    ``time/total_timesteps``) plus the algorithm's own ``extra`` rows, and dump them at ``model.num_timesteps``.
+
+    :param model: the algorithm whose logger, episode buffer and counters are used
+    :param extra: further ``key: value`` rows (e.g. ``{"rollout/temperature": 0.5}``), recorded as given
+    """
+    time_elapsed = max((time.time_ns() - model.start_time) / 1e9, sys.float_info.epsilon)
+    fps = int((model.num_timesteps - model._num_timesteps_at_start) / time_elapsed)
+    model.logger.record("time/episodes", model._episode_num, exclude="tensorboard")
+    if model.ep_info_buffer is not None and len(model.ep_info_buffer) > 0:
+        model.logger.record("rollout/ep_rew_mean", safe_mean([ep_info["r"] for ep_info in model.ep_info_buffer]))
+        model.logger.record("rollout/ep_len_mean", safe_mean([ep_info["l"] for ep_info in model.ep_info_buffer]))
+    for key, value in (extra or {}).items():
+        model.logger.record(key, value)
+    model.logger.record("time/fps", fps)
+    model.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
+    model.logger.record("time/total_timesteps", model.num_timesteps, exclude="tensorboard")
+    model.logger.dump(step=model.num_timesteps)

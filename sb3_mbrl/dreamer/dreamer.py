@@ -2,8 +2,6 @@ from __future__ import annotations
 
 import io
 import pathlib
-import sys
-import time
 import warnings
 from typing import Any, ClassVar, TypeVar, cast
 
@@ -14,14 +12,14 @@ from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import polyak_update, safe_mean
+from stable_baselines3.common.utils import polyak_update
 from torch.distributions import Categorical
 from torch.nn import functional as F
 
 from sb3_mbrl.common.latent import RSSMState, symlog
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
 from sb3_mbrl.common.sequence_replay import SequenceBatch, SequenceReplay
-from sb3_mbrl.common.utils import check_finite_transition, check_model_based_spaces
+from sb3_mbrl.common.utils import check_finite_transition, check_model_based_spaces, dump_rollout_logs
 from sb3_mbrl.dreamer.policies import DreamerPolicy, DreamerState
 
 SelfDreamer = TypeVar("SelfDreamer", bound="Dreamer")
@@ -500,16 +498,7 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
 
     def dump_logs(self) -> None:
         """Write the logs (rollout statistics, losses, time)."""
-        time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
-        fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
-        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
-        if self.ep_info_buffer is not None and len(self.ep_info_buffer) > 0:
-            self.logger.record("rollout/ep_rew_mean", safe_mean([ep_info["r"] for ep_info in self.ep_info_buffer]))
-            self.logger.record("rollout/ep_len_mean", safe_mean([ep_info["l"] for ep_info in self.ep_info_buffer]))
-        self.logger.record("time/fps", fps)
-        self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.dump(step=self.num_timesteps)
+        dump_rollout_logs(self)
 
     # ------------------------------------------------------------------ saving
 

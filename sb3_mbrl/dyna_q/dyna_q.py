@@ -1,5 +1,3 @@
-import sys
-import time
 from typing import Any, ClassVar, TypeVar, cast
 
 import numpy as np
@@ -11,7 +9,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.utils import LinearSchedule, is_vectorized_observation, safe_mean
 
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
-from sb3_mbrl.common.utils import check_finite_transition, check_model_based_spaces
+from sb3_mbrl.common.utils import check_finite_transition, check_model_based_spaces, dump_rollout_logs
 from sb3_mbrl.dyna_q.policies import TabularQPolicy
 from sb3_mbrl.dyna_q.tabular_model import PriorityQueue, TabularModel
 
@@ -384,22 +382,14 @@ class DynaQ(ClearLoadErrorsMixin, BaseAlgorithm):
     def dump_logs(self) -> None:
         """Write log data."""
         assert self.ep_info_buffer is not None and self.ep_success_buffer is not None and self.dyna_model is not None
-        time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
-        fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
-        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
-        if len(self.ep_info_buffer) > 0 and len(self.ep_info_buffer[0]) > 0:
-            self.logger.record("rollout/ep_rew_mean", safe_mean([ep_info["r"] for ep_info in self.ep_info_buffer]))
-            self.logger.record("rollout/ep_len_mean", safe_mean([ep_info["l"] for ep_info in self.ep_info_buffer]))
+        extra: dict[str, Any] = {}
         if len(self.ep_success_buffer) > 0:
-            self.logger.record("rollout/success_rate", safe_mean(self.ep_success_buffer))
-        self.logger.record("rollout/exploration_rate", self.exploration_rate)
-        self.logger.record("time/fps", fps)
-        self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.record("train/learning_rate", self.lr_schedule(self._current_progress_remaining))
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/n_planning_updates", self._n_planning_updates)
-        self.logger.record("train/n_observed_pairs", self.dyna_model.n_observed_pairs)
+            extra["rollout/success_rate"] = safe_mean(self.ep_success_buffer)
+        extra["rollout/exploration_rate"] = self.exploration_rate
+        extra["train/learning_rate"] = self.lr_schedule(self._current_progress_remaining)
+        extra["train/n_planning_updates"] = self._n_planning_updates
+        extra["train/n_observed_pairs"] = self.dyna_model.n_observed_pairs
         if self.priority_queue is not None:
-            self.logger.record("train/queue_size", len(self.priority_queue))
-        self.logger.dump(step=self.num_timesteps)
+            extra["train/queue_size"] = len(self.priority_queue)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        dump_rollout_logs(self, extra)

@@ -2,8 +2,6 @@ from __future__ import annotations
 
 import io
 import pathlib
-import sys
-import time
 from typing import Any, ClassVar, TypeVar, cast
 
 import numpy as np
@@ -14,7 +12,6 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
-from stable_baselines3.common.utils import safe_mean
 
 from sb3_mbrl.common import tasks
 from sb3_mbrl.common.buffers import flatten_replay_buffer, replay_buffer_successors
@@ -26,6 +23,7 @@ from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import (
     check_finite_transition,
     check_model_based_spaces,
+    dump_rollout_logs,
     resolve_callable,
     resolve_termination,
     vec_env_task_key,
@@ -458,16 +456,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
 
     def dump_logs(self) -> None:
         """Write the logs (rollout statistics, model fit metrics, planner statistics, time)."""
-        time_elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
-        fps = int((self.num_timesteps - self._num_timesteps_at_start) / time_elapsed)
-        self.logger.record("time/episodes", self._episode_num, exclude="tensorboard")
-        if self.ep_info_buffer is not None and len(self.ep_info_buffer) > 0:
-            self.logger.record("rollout/ep_rew_mean", safe_mean([ep_info["r"] for ep_info in self.ep_info_buffer]))
-            self.logger.record("rollout/ep_len_mean", safe_mean([ep_info["l"] for ep_info in self.ep_info_buffer]))
-        self.logger.record("time/fps", fps)
-        self.logger.record("time/time_elapsed", int(time_elapsed), exclude="tensorboard")
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.dump(step=self.num_timesteps)
+        dump_rollout_logs(self)
 
     # ------------------------------------------------------------------ saving
 
