@@ -22,6 +22,7 @@ import datetime
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
@@ -67,8 +68,17 @@ def machine() -> dict:
 
 
 def run_one(
-    env_id: str, algo: str, seed: int, steps: int, eval_every: int, out: Path, overrides: dict, diagnostics: bool = False
+    env_id: str, algo: str, seed: int, steps: int, eval_every: int, out: Path, overrides: dict, diagnostics: bool = False,
+    class_defaults: bool = False, checkpoint_dir: Path | None = None, checkpoint_every: int = 0,
 ) -> None:
+    """
+    One (algorithm, seed) run, evaluated every ``eval_every`` steps, its curve rewritten to ``out`` after each.
+
+    With ``checkpoint_dir`` the agent and its replay buffer are saved there every ``checkpoint_every`` steps, and a
+    run that finds a checkpoint resumes from it (its curve is cut back to the checkpoint's step): a run longer than a
+    session goes on in the next one. A resumed run is not bit-identical to an uninterrupted one (the env's episode
+    in progress and the evaluation env's episode seeds restart).
+    """
     import gymnasium as gym
     import torch as th
     from stable_baselines3 import SAC
@@ -78,24 +88,41 @@ def run_one(
     from sb3_mbrl import MBPO, DiagnosticsCallback
 
     th.set_num_threads(1)
-    if algo == "mbpo":
-        kwargs = {**CONFIGS.get(env_id, {}), **overrides}
-        policy = kwargs.pop("policy", "MlpPolicy")
-        model = MBPO(policy, env_id, seed=seed, **kwargs)
+    algo_class = MBPO if algo == "mbpo" else SAC
+    configs = {} if class_defaults else (CONFIGS if algo == "mbpo" else SAC_CONFIGS)
+    kwargs = {**configs.get(env_id, {}), **overrides}
+    policy = kwargs.pop("policy", "MlpPolicy")
+    ckpt = checkpoint_dir / f"{out.parent.name}_{out.stem}" if checkpoint_dir is not None else None
+    curve, wall, cpu, episodes = [], [], [], []
+    wall_offset = cpu_offset = 0.0
+    if ckpt is not None and (ckpt / "agent.zip").is_file():  # resume: the agent, its buffer and the curve so far
+        model = algo_class.load(ckpt / "agent.zip", env=gym.make(env_id))
+        model.set_random_seed(seed * 1_000_003 + model.num_timesteps)  # reproducible, not a replay of the first steps
+        model.load_replay_buffer(ckpt / "replay_buffer.pkl")
+        previous = json.loads(out.read_text())
+        keep = [i for i, c in enumerate(previous["curve"]) if c[0] <= model.num_timesteps]
+        curve = [previous["curve"][i] for i in keep]
+        wall, cpu = [previous["wall_s"][i] for i in keep], [previous["cpu_s"][i] for i in keep]
+        wall_offset, cpu_offset = (wall[-1], cpu[-1]) if keep else (0.0, 0.0)
+        if diagnostics and (out.with_suffix("") / "evaluations.npz").is_file():
+            npz = np.load(out.with_suffix("") / "evaluations.npz")
+            episodes = [(r, n) for t, r, n in zip(npz["timesteps"], npz["results"], npz["ep_lengths"], strict=True)
+                        if t <= model.num_timesteps]
+        if diagnostics and (out.with_suffix("") / "progress.csv").is_file():  # SB3's CSV logger truncates its file
+            parts = sorted(out.with_suffix("").glob("progress_part*.csv"))
+            (out.with_suffix("") / "progress.csv").rename(out.with_suffix("") / f"progress_part{len(parts)}.csv")
+        print(f"{algo} seed {seed}: resumed at step {model.num_timesteps} from {ckpt}", flush=True)
     else:
-        kwargs = {**SAC_CONFIGS.get(env_id, {}), **overrides}
-        policy = kwargs.pop("policy", "MlpPolicy")
-        model = SAC(policy, env_id, seed=seed, **kwargs)
+        model = algo_class(policy, env_id, seed=seed, **kwargs)
     callback = None
     if diagnostics:  # the SB3 logger's rows (diagnostics/*, model/*, train/*) in <run>/progress.csv
         model.set_logger(configure(str(out.with_suffix("")), ["csv"]))
         callback = DiagnosticsCallback(diagnostics_freq=eval_every, seed=seed)
     eval_env = gym.make(env_id)
-    eval_env.reset(seed=10_000 + seed)
-    curve, wall, cpu, episodes = [], [], [], []
-    start, cpu_start = time.perf_counter(), time.process_time()
+    eval_env.reset(seed=10_000 + seed + len(curve))
+    start, cpu_start = time.perf_counter() - wall_offset, time.process_time() - cpu_offset
     while model.num_timesteps < steps:
-        model.learn(eval_every, reset_num_timesteps=model.num_timesteps == 0, callback=callback)
+        model.learn(eval_every, reset_num_timesteps=model.num_timesteps == 0 and not curve, callback=callback)
         returns, lengths = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True, warn=False,
                                            return_episode_rewards=True)
         mean, std = float(np.mean(returns)), float(np.std(returns))
@@ -112,7 +139,34 @@ def run_one(
             "curve": curve, "wall_s": wall, "cpu_s": cpu, "s_per_env_step": wall[-1] / model.num_timesteps,
             "cpu_s_per_env_step": cpu[-1] / model.num_timesteps,
             "machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
+            "class_defaults": class_defaults, "resumed_from_checkpoints": ckpt is not None,
         }, indent=1))
+        if ckpt is not None and checkpoint_every > 0 and model.num_timesteps % checkpoint_every == 0:
+            ckpt.mkdir(parents=True, exist_ok=True)
+            model.save(ckpt / "agent.zip")
+            model.save_replay_buffer(ckpt / "replay_buffer.pkl")
+
+
+def merge_progress_parts(run_dir: Path) -> None:
+    """A resumed run's ``progress_part<k>.csv`` files and its current ``progress.csv``, as one ``progress.csv``."""
+    import pandas as pd
+
+    parts = sorted(run_dir.glob("progress_part*.csv"), key=lambda f: int(f.stem.removeprefix("progress_part")))
+    if not parts or not (run_dir / "progress.csv").is_file():
+        return
+    frames = [pd.read_csv(f) for f in [*parts, run_dir / "progress.csv"]]
+
+    def row_step(frame: pd.DataFrame) -> pd.Series:  # the diagnostics' rows carry their own step column
+        steps = [frame[c] for c in ("time/total_timesteps", "diagnostics/timesteps") if c in frame]
+        return pd.concat(steps, axis=1).max(axis=1) if steps else pd.Series(0, index=frame.index)
+
+    # each part is cut where the next one resumed (the rows logged after the last checkpoint were logged again)
+    kept = [f[row_step(f) < row_step(nxt).min()] for f, nxt in zip(frames[:-1], frames[1:], strict=True)]
+    merged = pd.concat([*kept, frames[-1]], ignore_index=True)
+    (run_dir / "merged").mkdir(exist_ok=True)  # the plot's input; the run's own files stay as written
+    merged.to_csv(run_dir / "merged" / "progress.csv", index=False)
+    if (run_dir / "evaluations.npz").is_file():
+        shutil.copyfile(run_dir / "evaluations.npz", run_dir / "merged" / "evaluations.npz")
 
 
 def first_at(curve: list, threshold: float) -> int | None:
@@ -192,12 +246,14 @@ def diagnose_runs(folder: Path, runs: list[dict]) -> None:
         run_dir = folder / f"{r['algo']}_seed{r['seed']}"
         if not (run_dir / "progress.csv").is_file():
             continue
+        merge_progress_parts(run_dir)
+        source = run_dir / "merged" if (run_dir / "merged" / "progress.csv").is_file() else run_dir
         if not (run_dir / "evaluations.npz").is_file():
             # runs from before the npz was written: the JSON's evaluation means, one value per evaluation
             curve = np.array(r["curve"])
             np.savez(run_dir / "evaluations.npz", timesteps=curve[:, 0].astype(np.int64), results=curve[:, 1:2],
                      ep_lengths=np.zeros((len(curve), 1), dtype=np.int64))
-        plot_run_diagnostics(str(run_dir), str(run_dir / "diagnostics.png"))
+        plot_run_diagnostics(str(source), str(run_dir / "diagnostics.png"))
 
 
 def main() -> None:
@@ -212,6 +268,11 @@ def main() -> None:
     parser.add_argument("--tag", default="", help="variant name: results go to results/mbpo/<env>-<tag>/")
     parser.add_argument("--diagnostics", action="store_true",
                         help="log DiagnosticsCallback every --eval-every steps to <results>/<algo>_seed<k>/progress.csv")
+    parser.add_argument("--class-defaults", action="store_true",
+                        help="the algorithms' class defaults (plus --override) instead of CONFIGS / SAC_CONFIGS")
+    parser.add_argument("--checkpoint-dir", default=None,
+                        help="save agent + replay buffer here every --checkpoint-every steps; resume from it if found")
+    parser.add_argument("--checkpoint-every", type=int, default=2500)
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--threshold", type=float, default=None)
     parser.add_argument("--floor", type=float, default=None)
@@ -226,7 +287,8 @@ def main() -> None:
     if args._run:
         algo, seed = args._run[0], int(args._run[1])
         run_one(args.env, algo, seed, args.steps, args.eval_every, folder / f"{algo}_seed{seed}.json",
-                json.loads(args.override), args.diagnostics)
+                json.loads(args.override), args.diagnostics, args.class_defaults,
+                Path(args.checkpoint_dir) if args.checkpoint_dir else None, args.checkpoint_every)
         return
     jobs = [(a, s) for a in args.algos for s in args.seeds]
     running: list[subprocess.Popen] = []
@@ -239,6 +301,10 @@ def main() -> None:
                str(args.eval_every), "--override", args.override, "--tag", args.tag, "--_run", algo, str(seed)]
         if args.diagnostics:
             cmd.append("--diagnostics")
+        if args.class_defaults:
+            cmd.append("--class-defaults")
+        if args.checkpoint_dir:
+            cmd += ["--checkpoint-dir", args.checkpoint_dir, "--checkpoint-every", str(args.checkpoint_every)]
         running.append(subprocess.Popen(cmd, env=env))
     for p in running:
         p.wait()
