@@ -359,3 +359,56 @@ def sample_dreamer_params(trial: Any, n_actions: int, n_envs: int, additional_ar
     :return: constructor arguments
     """
     return _sample(DREAMER_SPACE, trial, convert_dreamer_params)
+
+
+#: The three MLPs of MuZeroPolicy (``policy_kwargs["net_arch"]``) MuZero's sampler chooses from, by name: smaller
+#: than :data:`NET_ARCHS` (the lock is solved with ``[32]``, and every simulation of every step runs them)
+MUZERO_NET_ARCHS = {"tiny": [32], "small": [64, 64], "medium": [128, 128]}
+
+#: MuZero: the discount, the learning rate, the batch size, gradient steps per env step, the search's simulations and
+#: PUCT constant, the root noise, the unroll length K, the n of the n-step value targets and the network sizes.
+MUZERO_SPACE: SearchSpace = (
+    ("one_minus_gamma", ("gamma",), _float("one_minus_gamma", 3e-3, 0.1, log=True)),
+    ("learning_rate", ("learning_rate",), _float("learning_rate", 3e-4, 3e-2, log=True)),
+    ("batch_size_pow", ("batch_size",), _int("batch_size_pow", 5, 8)),
+    ("gradient_steps", ("gradient_steps",), _categorical("gradient_steps", [1, 2, 4])),
+    ("n_simulations", ("n_simulations",), _categorical("n_simulations", [8, 16, 25, 50])),
+    ("c_puct", ("c_puct",), _float("c_puct", 0.5, 2.5)),
+    ("dirichlet_alpha", ("dirichlet_alpha",), _categorical("dirichlet_alpha", [0.1, 0.25, 0.5, 1.0])),
+    ("n_unroll_steps", ("n_unroll_steps",), _categorical("n_unroll_steps", [3, 5, 8])),
+    ("td_steps", ("td_steps",), _categorical("td_steps", [5, 10, 20, 50])),
+    ("net_arch", ("policy_kwargs",), _categorical("net_arch", list(MUZERO_NET_ARCHS))),
+    ("latent_dim", ("policy_kwargs",), _categorical("latent_dim", [8, 16, 32])),
+)
+
+
+def convert_muzero_params(params: dict[str, Any]) -> dict[str, Any]:
+    """
+    Optuna params of :func:`sample_muzero_params` to MuZero arguments.
+
+    :param params: the raw values (``trial.params``)
+    :return: constructor arguments
+    """
+    hyperparams = dict(params)
+    policy_kwargs: dict[str, Any] = {}
+    if "net_arch" in hyperparams:
+        policy_kwargs["net_arch"] = list(MUZERO_NET_ARCHS[hyperparams.pop("net_arch")])
+    if "latent_dim" in hyperparams:
+        policy_kwargs["latent_dim"] = hyperparams.pop("latent_dim")
+    hyperparams = _convert_common(hyperparams)
+    if policy_kwargs:
+        hyperparams["policy_kwargs"] = policy_kwargs
+    return hyperparams
+
+
+def sample_muzero_params(trial: Any, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+    """
+    Optuna sampler for MuZero (:data:`MUZERO_SPACE`), with rl-zoo3's sampler signature.
+
+    :param trial: the Optuna trial
+    :param n_actions: number of actions of the env (unused)
+    :param n_envs: number of parallel envs (unused)
+    :param additional_args: rl-zoo3's extra arguments (unused)
+    :return: constructor arguments
+    """
+    return _sample(MUZERO_SPACE, trial, convert_muzero_params)

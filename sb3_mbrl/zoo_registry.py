@@ -21,11 +21,13 @@ from sb3_mbrl.hyperparams_opt import (
     convert_dyna_dqn_params,
     convert_dyna_q_params,
     convert_mbpo_params,
+    convert_muzero_params,
     convert_pets_params,
     sample_dreamer_params,
     sample_dyna_dqn_params,
     sample_dyna_q_params,
     sample_mbpo_params,
+    sample_muzero_params,
     sample_pets_params,
 )
 
@@ -78,6 +80,9 @@ ZOO_ALGORITHMS: tuple[ZooAlgorithm, ...] = (
     ZooAlgorithm("dyna_dqn", "sb3_mbrl:DynaDQN", sample_dyna_dqn_params, convert_dyna_dqn_params, "CartPole-v1", "dqn"),
     ZooAlgorithm("dyna_q", "sb3_mbrl:DynaQ", sample_dyna_q_params, convert_dyna_q_params, "sb3_mbrl/DynaMaze-v0"),
     ZooAlgorithm("dreamer", "sb3_mbrl:Dreamer", sample_dreamer_params, convert_dreamer_params, "Pendulum-v1", "sac"),
+    ZooAlgorithm(
+        "muzero", "sb3_mbrl:MuZero", sample_muzero_params, convert_muzero_params, "sb3_mbrl/CombinationLock-v0", "dqn"
+    ),
 )
 #: :data:`ZOO_ALGORITHMS` by rl-zoo3 name
 ZOO_BY_NAME = {algo.name: algo for algo in ZOO_ALGORITHMS}

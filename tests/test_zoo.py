@@ -42,6 +42,9 @@ TINY = {
         "model_train_freq:100", "rollouts_per_step:2", "model_fit_kwargs:dict(max_epochs=2)",
     ]),
     "dyna_q": ("sb3_mbrl/DynaMaze-v0", []),
+    "muzero": ("sb3_mbrl/CombinationLock-v0", [
+        "learning_starts:50", "n_simulations:4", "batch_size:16", "policy_kwargs:dict(net_arch=[16],latent_dim=8)",
+    ]),
 }
 
 
@@ -105,6 +108,7 @@ MBPO_ENTRIES = yaml.safe_load((zoo_registry.CONFIG_DIR / "mbpo.yml").read_text()
 @pytest.mark.parametrize("env_id", sorted(MBPO_ENTRIES))
 def test_mbpo_entries_build(env_id, tmp_path, monkeypatch):
     """Every MBPO entry gives a working agent (the hyperparameters rl-zoo3 would pass, on the wrapped env)."""
+    import rl_zoo3.exp_manager
     from rl_zoo3.utils import get_wrapper_class
 
     monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
@@ -118,12 +122,56 @@ def test_mbpo_entries_build(env_id, tmp_path, monkeypatch):
     wrapper = get_wrapper_class(entry)
     env = wrapper(env) if wrapper is not None else env
     kwargs = {k: v for k, v in entry.items() if k not in ZOO_KEYS}
-    kwargs.update(policy_kwargs=eval(kwargs.get("policy_kwargs", "None")), buffer_size=1000)
-    model = MBPO(env=env, **kwargs)
+    for key in ("policy_kwargs", "replay_buffer_class", "replay_buffer_kwargs"):  # rl-zoo3 evaluates these strings
+        if isinstance(kwargs.get(key), str):
+            kwargs[key] = eval(kwargs[key], vars(rl_zoo3.exp_manager))
+    model = MBPO(env=env, **{**kwargs, "buffer_size": 1000})
     assert model.dynamics_model.n_members == entry["model_kwargs"]["n_members"]
     model.predict(env.observation_space.sample())
     if env_id == "Ant-v5":
         assert env.observation_space.shape == (27,)  # the paper's observation, without contact forces
+    if entry["policy"] == "MultiInputPolicy":  # a goal env natively: HER with imagined goal rollouts
+        from sb3_mbrl.common.goal import GoalModelAugmentedReplayBuffer
+
+        assert isinstance(model.replay_buffer, GoalModelAugmentedReplayBuffer)
+        assert model.replay_buffer.n_sampled_goal == entry.get("replay_buffer_kwargs", {}).get("n_sampled_goal", 4)
+
+
+MUZERO_ENTRIES = yaml.safe_load((zoo_registry.CONFIG_DIR / "muzero.yml").read_text())
+
+
+@pytest.mark.parametrize("env_id", sorted(MUZERO_ENTRIES))
+def test_muzero_entries_build(env_id):
+    """Every MuZero entry gives a working agent with the hyperparameters rl-zoo3 would pass (the lock's: those of
+    the learning check in tests/test_muzero.py)."""
+    from sb3_mbrl import MuZero
+
+    entry = dict(MUZERO_ENTRIES[env_id])
+    kwargs = {k: v for k, v in entry.items() if k not in ZOO_KEYS}
+    kwargs.update(policy_kwargs=eval(kwargs.get("policy_kwargs", "None")))
+    model = MuZero(env=env_id, seed=0, **kwargs)
+    if env_id == "sb3_mbrl/CombinationLock-v0":
+        assert (model.gamma, model.n_simulations, model.td_steps, model.batch_size) == (0.9, 25, 15, 64)
+        assert model.policy.net_arch == [32] and model.policy.latent_dim == 16
+    model.predict(model.observation_space.sample(), deterministic=True)
+
+
+def test_muzero_sampler_draws_valid_settings():
+    """Sampled MuZero configurations construct and train (a few steps each, on the lock)."""
+    from sb3_mbrl import MuZero
+
+    zoo_algo = zoo_registry.ZOO_BY_NAME["muzero"]
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    for _ in range(3):
+        trial = study.ask()
+        sampled = zoo_algo.sampler(trial, 2, 1, {"using_her_replay_buffer": False, "her_kwargs": {}})
+        assert 0.9 <= sampled["gamma"] < 1.0 and set(sampled["policy_kwargs"]) == {"net_arch", "latent_dim"}
+        assert sampled["policy_kwargs"]["net_arch"] in hyperparams_opt.MUZERO_NET_ARCHS.values()
+        sampled.update(n_simulations=2, batch_size=4)  # keep the check short
+        model = MuZero("MuZeroPolicy", "sb3_mbrl/CombinationLock-v0", learning_starts=10, seed=0, **sampled)
+        model.learn(20)
+        assert model.num_timesteps == 20
+        study.tell(trial, 0.0)
 
 
 # ---------------------------------------------------------------------------------------------------- argv
@@ -404,7 +452,30 @@ def test_robotics_entry_runs_from_yaml(env_id, tmp_path):
     assert len(model.observation_space.shape) == 1  # the Dict observation was flattened by the YAML's env_wrapper
 
 
-@pytest.mark.parametrize("algo", ["pets", "dyna_dqn", "dyna_q"])
+@pytest.mark.parametrize("env_id", ["GoalPointReach-v0", "FetchReach-v4"])
+def test_goal_entry_runs_from_yaml(env_id, tmp_path):
+    """The goal-env entries (MultiInputPolicy: MBPO + HER on the Dict observations) train and replay from the CLI."""
+    from sb3_mbrl.common.goal import GoalModelAugmentedReplayBuffer
+
+    if env_id.startswith("Fetch"):
+        pytest.importorskip("gymnasium_robotics")
+    run_cli("train", "--env", env_id, "-n", "300", "--eval-freq", "150", "--eval-episodes", "1", "--no-progress",
+            "-f", str(tmp_path / "logs"), "--hyperparams", *TINY_MBPO, cwd=tmp_path)
+    run_dir = tmp_path / "logs" / "mbpo" / f"{env_id}_1"
+    assert (run_dir / "evaluations.npz").is_file()
+    model = MBPO.load(run_dir / f"{env_id}.zip", env=make_goal_env(env_id), device="cpu")
+    assert isinstance(model.observation_space, gym.spaces.Dict)
+    assert isinstance(model.replay_buffer, GoalModelAugmentedReplayBuffer) and model.model_based_state.n_fits >= 1
+    run_cli("enjoy", "--env", env_id, "-f", str(tmp_path / "logs"), "--no-render", "-n", "100", cwd=tmp_path)
+
+
+def make_goal_env(env_id: str):
+    from stable_baselines3.common.env_util import make_vec_env
+
+    return make_vec_env(env_id, n_envs=1, env_kwargs=MBPO_ENTRIES[env_id].get("env_kwargs"))
+
+
+@pytest.mark.parametrize("algo", ["pets", "dyna_dqn", "dyna_q", "muzero"])
 def test_other_algorithms_train_from_yaml(algo, tmp_path):
     algorithm_class(algo)
     env_id, overrides = TINY[algo]

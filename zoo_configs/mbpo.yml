@@ -137,3 +137,54 @@ FetchReachDense-v4:
   rollout_schedule: [1, 1, 1, 1]
   real_ratio: 0.1
   learn_termination: False
+
+# Goal envs natively (Dict observations, no FlattenObservation): MultiInputPolicy on a goal env makes MBPO combine
+# HER with imagined goal rollouts (docs/algorithms/mbpo.md, "Goal-conditioned tasks"). `replay_buffer_class:
+# HerReplayBuffer` (MBPO's goal buffer subclasses it) as in rl-zoo3's her.yml: rl-zoo3's enjoy then loads the agent
+# with its env, which a HER buffer needs; replay_buffer_kwargs are HerReplayBuffer's.
+#
+# FetchReach: the settings of benchmarks/mbpo_her_fetch.py (success rate 0.95 reached at 1,500 / 2,500 / 2,500 env
+# steps on seeds 0 / 1 / 2, the zoo's SAC + HER at 5,500; docs/algorithms/mbpo.md); the model is MBPO's default
+# ensemble (7 x 4x200, 5 elites, deterministic), written out; 3,000 steps as the benchmark.
+FetchReach-v4:
+  n_timesteps: 3000
+  policy: 'MultiInputPolicy'
+  replay_buffer_class: HerReplayBuffer
+  monitor_kwargs: "dict(info_keywords=('is_success',))"
+  gamma: 0.95
+  learning_rate: !!float 1e-3
+  learning_starts: 500
+  batch_size: 256
+  gradient_steps: 5
+  buffer_size: 100000
+  model_kwargs: {n_members: 7, n_elites: 5, hidden_sizes: [200, 200, 200, 200]}
+  model_train_freq: 250
+  rollouts_per_step: 100
+  rollout_schedule: [1, 1, 1, 1]
+  real_ratio: 0.5
+  replay_buffer_kwargs: {n_sampled_goal: 4, goal_selection_strategy: future}
+
+# sb3-mbrl's cheap sparse-reward goal task (sb3_mbrl.common.envs.GoalPointReachEnv), with the settings of
+# tests/test_mbpo_her.py's learning check: its reachable variant (20 steps of 0.2, success within 0.15; reached
+# goals in >= 50 % of the episodes after 1,000 env steps, a random policy in <= 10 %).
+GoalPointReach-v0:
+  n_timesteps: 1000
+  policy: 'MultiInputPolicy'
+  replay_buffer_class: HerReplayBuffer
+  env_kwargs:
+    max_episode_steps: 20
+    step_size: 0.2
+    distance_threshold: 0.15
+  monitor_kwargs: "dict(info_keywords=('is_success',))"
+  gamma: 0.95
+  learning_rate: !!float 1e-3
+  learning_starts: 200
+  batch_size: 128
+  gradient_steps: 2
+  buffer_size: 10000
+  policy_kwargs: "dict(net_arch=[64, 64])"
+  model_kwargs: {n_members: 3, n_elites: 2, hidden_sizes: [64, 64]}
+  model_fit_kwargs: {min_steps: 100, max_epochs: 20}
+  model_train_freq: 200
+  rollouts_per_step: 20
+  real_ratio: 0.5

@@ -25,7 +25,7 @@ import random
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from typing import cast
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -39,6 +39,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize, 
 from torch.nn import functional as F
 
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer, flatten_replay_buffer
+from sb3_mbrl.common.goal import GoalModelAugmentedReplayBuffer, goal_model_state, is_goal_observation_space
 from sb3_mbrl.common.model_state import ModelBasedState
 from sb3_mbrl.common.models import EnsembleDynamicsModel, ModelPredictionError
 from sb3_mbrl.common.trajectories import Trajectory, collect_trajectories, k_step_errors
@@ -104,7 +105,10 @@ class DiagnosticsCallback(BaseCallback):
 
     Works with MBPO (SAC host), DynaDQN (DQN host), and SAC / TD3 / DQN with a
     :class:`~sb3_mbrl.common.buffers.ModelAugmentedReplayBuffer` and a ``dynamics_model`` set by hand; without a model
-    or an augmented buffer, the model and pool keys are skipped. Place it after the model callbacks (MBPO and DynaDQN
+    or an augmented buffer, the model and pool keys are skipped. On goal envs (MBPO + HER, Dict observations), the
+    policy and critic see the Dict observations, the model its ``(observation, achieved_goal)`` states, and the model's
+    reward is the env's ``compute_reward`` of the predicted achieved goal, as in MBPO's goal imagination; the real
+    batch is HER's (relabelled) rows. Place it after the model callbacks (MBPO and DynaDQN
     put the user's callbacks after theirs), so that a run "at a model fit" sees the new model and imagined pool. It
     runs at the end of a rollout chunk (``on_rollout_end``), before the host's ``train()``.
 
@@ -215,7 +219,7 @@ class DiagnosticsCallback(BaseCallback):
         venv = env if isinstance(env, VecEnv) else DummyVecEnv([lambda: env])
         if venv.num_envs != 1:
             raise ValueError(f"The diagnostics env must be a single env, got {venv.num_envs}")
-        if venv.observation_space.shape != algo.observation_space.shape:
+        if _space_shapes(venv.observation_space) != _space_shapes(algo.observation_space):
             raise ValueError(
                 f"The diagnostics env's observations {venv.observation_space} do not match the agent's "
                 f"{algo.observation_space}: pass an env_fn that applies the training env's wrappers"
@@ -315,15 +319,35 @@ class DiagnosticsCallback(BaseCallback):
         env.seed(self.seed)
         deterministic = hasattr(algo, "exploration_rate") if self.deterministic is None else self.deterministic
         assert self.max_episode_steps is not None
-        return collect_trajectories(algo, env, self.n_episodes, self.max_episode_steps, deterministic=deterministic)
+        state_fn = goal_model_state if self._goal else None  # the goal model's (observation, achieved_goal)
+        return collect_trajectories(
+            algo, env, self.n_episodes, self.max_episode_steps, deterministic=deterministic, state_fn=state_fn
+        )
+
+    @property
+    def _goal(self) -> bool:
+        """A goal env (Dict observations with HER): the model's states are not the policy's observations."""
+        return is_goal_observation_space(self.model.observation_space)
 
     # ------------------------------------------------------------------------------------------------ helpers
 
-    def _policy_obs(self, raw_obs: np.ndarray) -> th.Tensor:
-        """Raw observations as the policy and critic see them (normalised with the training VecNormalize)."""
+    def _policy_obs(self, raw_obs: np.ndarray | dict[str, np.ndarray]) -> th.Tensor | dict[str, th.Tensor]:
+        """Raw observations (a batch; Dict observations by key) as the policy and critic see them (normalised with
+        the training VecNormalize)."""
         vec_normalize = self.model.get_vec_normalize_env()
         obs = vec_normalize.normalize_obs(raw_obs) if vec_normalize is not None else raw_obs
-        return cast(th.Tensor, self.model.policy.obs_to_tensor(np.asarray(obs, dtype=np.float32))[0])  # flat Box obs
+        if isinstance(obs, dict):
+            obs = {key: np.asarray(value, dtype=np.float32) for key, value in obs.items()}
+        else:
+            obs = np.asarray(obs, dtype=np.float32)
+        return cast(Any, self.model.policy.obs_to_tensor(obs)[0])
+
+    @staticmethod
+    def _observations(trajectory: Trajectory, rows: slice | int) -> np.ndarray | dict[str, np.ndarray]:
+        """The policy's raw observations of a trajectory's rows (its Dict observations where it has them)."""
+        if trajectory.observations is not None:
+            return {key: value[rows] for key, value in trajectory.observations.items()}
+        return trajectory.states[rows]
 
     def _reward_scale(self) -> float:
         """Factor from the agent's (possibly VecNormalize-scaled) reward units to raw return units."""
@@ -332,7 +356,7 @@ class DiagnosticsCallback(BaseCallback):
             return 1.0
         return float(np.sqrt(vec_normalize.ret_rms.var + vec_normalize.epsilon))
 
-    def _q_values(self, obs: th.Tensor, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def _q_values(self, obs: Any, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Per-row mean and min over critics of Q(obs, actions) (buffer-space actions), or None without a critic."""
         algo = self.model
         if hasattr(algo, "q_net"):  # DQN
@@ -343,7 +367,7 @@ class DiagnosticsCallback(BaseCallback):
         critic = getattr(algo, "critic", None)
         if critic is None:
             return None
-        out = critic(obs, th.as_tensor(np.asarray(actions, dtype=np.float32), device=obs.device))
+        out = critic(obs, th.as_tensor(np.asarray(actions, dtype=np.float32), device=algo.device))
         if isinstance(out, tuple | list):
             q = th.cat(out, dim=1)  # (batch, n_critics)
         else:  # distributional critics (TQC): (batch, n_critics, n_quantiles)
@@ -358,12 +382,12 @@ class DiagnosticsCallback(BaseCallback):
             return th.exp(algo.log_ent_coef.detach())
         return algo.ent_coef_tensor
 
-    def _log_prob(self, obs: th.Tensor, actions: np.ndarray) -> th.Tensor:
+    def _log_prob(self, obs: Any, actions: np.ndarray) -> th.Tensor:
         """SAC's log pi(a|s) of given buffer-space actions (the tanh-squashed Gaussian's density)."""
         actor = cast(SAC, self.model).actor  # only called for a SAC host
         mean_actions, log_std, kwargs = actor.get_action_dist_params(obs)
         dist = actor.action_dist.proba_distribution(mean_actions, log_std, **kwargs)
-        return dist.log_prob(th.as_tensor(np.asarray(actions, dtype=np.float32), device=obs.device))
+        return dist.log_prob(th.as_tensor(np.asarray(actions, dtype=np.float32), device=self.model.device))
 
     # ------------------------------------------------------------------------------------------------ 1. values
 
@@ -380,7 +404,8 @@ class DiagnosticsCallback(BaseCallback):
         }
         scale = self._reward_scale()
         q = self._q_values(
-            self._policy_obs(np.stack([t.states[0] for t in trajectories])), np.stack([t.actions[0] for t in trajectories])
+            self._policy_obs(_stack([self._observations(t, 0) for t in trajectories])),
+            np.stack([t.actions[0] for t in trajectories]),
         )
         if q is not None:
             q_mean, q_min = q[0] * scale, q[1] * scale
@@ -397,7 +422,8 @@ class DiagnosticsCallback(BaseCallback):
                 if len(traj.actions) < 2:
                     soft.append(ret)
                     continue
-                log_prob = self._log_prob(self._policy_obs(traj.states[1:-1]), traj.actions[1:]).cpu().numpy()
+                obs = self._policy_obs(self._observations(traj, slice(1, -1)))
+                log_prob = self._log_prob(obs, traj.actions[1:]).cpu().numpy()
                 bonus = -float(ent_coef.item()) * scale * log_prob.reshape(-1)
                 soft.append(ret + discounted_return(np.concatenate([[0.0], bonus]), gamma))
             metrics["mc_return_soft"] = float(np.mean(soft))
@@ -411,7 +437,10 @@ class DiagnosticsCallback(BaseCallback):
         buffer = getattr(self.model, "replay_buffer", None)
         if buffer is None or buffer.size() == 0:
             return None
-        obs = flatten_replay_buffer(buffer)["obs"]
+        if isinstance(buffer, GoalModelAugmentedReplayBuffer):
+            obs = buffer.real_transitions()["obs"]  # the goal model's (observation, achieved_goal) states
+        else:
+            obs = flatten_replay_buffer(buffer)["obs"]
         obs = obs.reshape(len(obs), -1)
         if len(obs) > _STATE_STD_ROWS:
             obs = obs[np.random.randint(0, len(obs), size=_STATE_STD_ROWS)]
@@ -438,6 +467,13 @@ class DiagnosticsCallback(BaseCallback):
                 if np.isfinite(normalised[k - 1]).all():
                     metrics[name] = float(normalised[k - 1].mean())
         predicted = sample.reward.cpu().numpy().astype(np.float64)
+        buffer = getattr(self.model, "replay_buffer", None)
+        if isinstance(buffer, GoalModelAugmentedReplayBuffer) and buffer.env is not None:
+            # a goal model learns no reward: as in MBPO's goal imagination, the env's compute_reward of the predicted
+            # achieved goal and the row's desired goal
+            achieved = sample.next_obs.cpu().numpy()[:, buffer.goal_dims["observation"] :]
+            desired = np.concatenate([t.observations["desired_goal"][:-1] for t in trajectories])  # type: ignore[index]
+            predicted = buffer.compute_reward(achieved, desired).astype(np.float64)
         metrics["model_reward_error"] = float(np.abs(predicted - rewards).mean())
         metrics["model_reward_pred_mean"] = float(predicted.mean())
         metrics["model_reward_real_mean"] = float(rewards.mean())
@@ -459,6 +495,8 @@ class DiagnosticsCallback(BaseCallback):
                 metrics["target_entropy"] = float(sac.target_entropy)
         if buffer is None or buffer.size() == 0:
             return metrics
+        if isinstance(buffer, GoalModelAugmentedReplayBuffer) and not np.any(buffer.ep_length > 0):
+            return metrics  # HER samples finished episodes only
         env = algo.get_vec_normalize_env()
         if isinstance(buffer, ModelAugmentedReplayBuffer):
             real = buffer.sample_real(self.batch_size, env=env)
@@ -523,3 +561,17 @@ class DiagnosticsCallback(BaseCallback):
             metrics["imagined_nan_rollouts_frac"] = last.n_dropped / last.n_rollouts
             metrics["imagined_steps_per_rollout"] = last.n_added / last.n_rollouts
         return metrics
+
+
+def _space_shapes(space: gym.Space) -> Any:
+    """The shape of a space, by key for a Dict space (whose own shape is None)."""
+    if isinstance(space, gym.spaces.Dict):
+        return {key: _space_shapes(sub) for key, sub in space.spaces.items()}
+    return space.shape
+
+
+def _stack(rows: Sequence[np.ndarray | dict[str, np.ndarray]]) -> np.ndarray | dict[str, np.ndarray]:
+    """One observation per trajectory stacked into a batch (Dict observations by key)."""
+    if isinstance(rows[0], dict):
+        return {key: np.stack([cast(dict, row)[key] for row in rows]) for key in rows[0]}
+    return np.stack(cast(Sequence[np.ndarray], rows))

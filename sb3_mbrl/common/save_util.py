@@ -78,6 +78,10 @@ def _explain(name: str, path: Any, err: BaseException, entries: list[str] | None
         return (f"{head}: the env passed to load() does not match the saved agent ({message}). Pass an env with the "
                 "observation and action spaces the agent was trained on, or load without env= and set one with "
                 "set_env() later.")
+    if isinstance(err, AssertionError) and "must pass an environment" in message:
+        # SB3's HerReplayBuffer (and MBPO's goal buffer, a subclass) is built with the env, also at load time
+        return (f"{head}: its replay buffer (HER, for a goal env) needs the env at load time ({message}). Pass it: "
+                f"{name}.load(path, env=env).")
     if entries is not None and "data" not in entries:
         return (f"{head}: the zip has no 'data' entry, so it is not a file saved by an SB3 algorithm's save() "
                 f"(its entries: {', '.join(entries) or 'none'}).")

@@ -6,7 +6,7 @@ Real trajectories of an agent and open-loop predictions of its dynamics model al
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -18,13 +18,15 @@ class Trajectory:
     """
     One real episode: raw (unnormalised) states ``s_0 .. s_T``, the model-space actions ``a_0 .. a_{T-1}``, and
     (where recorded) the raw rewards ``r_0 .. r_{T-1}`` and whether it ended by a termination (not a time limit or
-    the step cap).
+    the step cap). With Dict observations (goal envs), ``observations`` holds the raw Dict observations ``o_0 ..
+    o_T`` by key, as the policy sees them, and ``states`` the model's state vectors of them.
     """
 
     states: np.ndarray  # (T + 1, obs_dim)
     actions: np.ndarray  # (T, act_dim) for Box, (T,) for Discrete
     rewards: np.ndarray | None = None  # (T,)
     terminated: bool = False
+    observations: dict[str, np.ndarray] | None = None  # Dict observations only: (T + 1, dim) by key
 
 
 def model_actions(agent: Any, actions: np.ndarray) -> np.ndarray:
@@ -41,7 +43,12 @@ def model_actions(agent: Any, actions: np.ndarray) -> np.ndarray:
 
 
 def collect_trajectories(
-    agent: Any, env: Any, n_episodes: int, max_steps: int = 1000, deterministic: bool = True
+    agent: Any,
+    env: Any,
+    n_episodes: int,
+    max_steps: int = 1000,
+    deterministic: bool = True,
+    state_fn: Callable[[dict[str, np.ndarray]], np.ndarray] | None = None,
 ) -> list[Trajectory]:
     """
     Run the agent in a one-env VecEnv and record raw states, actions and rewards (``VecNormalize`` observations are
@@ -53,6 +60,8 @@ def collect_trajectories(
     :param n_episodes: episodes to run
     :param max_steps: cap on the steps of each episode
     :param deterministic: deterministic actions (else the policy's own sampling)
+    :param state_fn: Dict observations only: a batch of them (arrays by key) to the model's state vectors (a goal
+        model's: :func:`sb3_mbrl.common.goal.goal_model_state`); None: the Dict's values concatenated in its key order
     """
     from stable_baselines3.common.vec_env import unwrap_vec_normalize
 
@@ -67,10 +76,15 @@ def collect_trajectories(
         # VecNormalize normalises the terminal observation it puts in the info dict
         return cast(np.ndarray, vec_normalize.unnormalize_obs(obs)) if vec_normalize is not None else obs
 
+    def first(batch: Any) -> Any:  # the one env's observation of a VecEnv batch (a Dict's by key)
+        if isinstance(batch, dict):
+            return {key: np.asarray(value)[0] for key, value in batch.items()}
+        return np.asarray(batch)[0]
+
     trajectories = []
     obs = env.reset()
     for _ in range(n_episodes):
-        states, actions, rewards = [np.asarray(raw(obs))[0].astype(np.float32)], [], []
+        observed, actions, rewards = [first(raw(obs))], [], []
         terminated = False
         for _ in range(max_steps):
             action, _ = agent.predict(obs, deterministic=deterministic)
@@ -79,16 +93,22 @@ def collect_trajectories(
                 reward = vec_normalize.get_original_reward()
             actions.append(model_actions(agent, action)[0])
             rewards.append(float(np.asarray(reward).reshape(-1)[0]))
-            next_obs = raw_terminal(infos[0]["terminal_observation"]) if dones[0] else raw(obs)[0]
-            states.append(np.asarray(next_obs).reshape(-1).astype(np.float32))
+            observed.append(raw_terminal(infos[0]["terminal_observation"]) if dones[0] else first(raw(obs)))
             if dones[0]:
                 terminated = not infos[0].get("TimeLimit.truncated", False)
                 break
         else:
             obs = env.reset()
-        trajectories.append(
-            Trajectory(np.stack(states), np.stack(actions), np.asarray(rewards, dtype=np.float64), terminated)
-        )
+        observations = None
+        if isinstance(observed[0], dict):
+            observations = {key: np.stack([np.asarray(o[key]) for o in observed]).astype(np.float32) for key in observed[0]}
+            states = state_fn(observations) if state_fn is not None else np.concatenate(list(observations.values()), -1)
+        else:
+            states = np.stack([np.asarray(o).reshape(-1) for o in observed])
+        trajectories.append(Trajectory(
+            np.asarray(states, dtype=np.float32), np.stack(actions), np.asarray(rewards, dtype=np.float64), terminated,
+            observations,
+        ))
     return trajectories
 
 
