@@ -18,6 +18,7 @@ from sb3_mbrl.mbpo import MBPO
 from sb3_mbrl.mcts import MCTSPolicy
 from sb3_mbrl.muzero import MuZero, MuZeroPolicy
 from sb3_mbrl.pets import PETS, MPCPolicy
+from sb3_mbrl.svg import SVG
 
 # Read version from file
 version_file = os.path.join(os.path.dirname(__file__), "version.txt")
@@ -26,6 +27,7 @@ with open(version_file) as file_handler:
 
 __all__ = [
     "MBPO",
+    "SVG",
     "DynaQ",
     "DynaDQN",
     "PETS",

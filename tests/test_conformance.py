@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_mbrl import MBPO, PETS, Dreamer, DynaDQN, DynaQ, MuZero
+from sb3_mbrl import MBPO, PETS, SVG, Dreamer, DynaDQN, DynaQ, MuZero
 
 
 @dataclass
@@ -33,6 +33,10 @@ class Case:
     policy: str = "MlpPolicy"
     multi_env: bool = True  # False: n_envs > 1 must raise a clear ValueError
     label: str = ""  # the test id when one algorithm has several cases
+    # True: a HER replay buffer (SB3's HerReplayBuffer, MBPO's goal buffer): load() needs the env (the buffer is built
+    # with it; without one a ValueError must say so), and a resumed run its replay buffer (HER samples finished
+    # episodes only, so the first update after a resume without one would have nothing to sample, as in SB3)
+    her_buffer: bool = False
 
     def __repr__(self) -> str:
         return self.label or self.algo.__name__
@@ -47,6 +51,12 @@ CASES = [
         model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2),
         model_train_freq=100, rollouts_per_step=4,
         epoch_length=100,
+    )),
+    # MBPO's model and critic, the actor trained through a 2-step unroll of the model
+    Case(SVG, "Pendulum-v1", dict(
+        learning_starts=100, gradient_steps=1, batch_size=32, policy_kwargs=dict(net_arch=[16]),
+        model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2),
+        model_train_freq=100, rollouts_per_step=4, epoch_length=100, horizon=2,
     )),
     # FrozenLake's time limit keeps greedy evaluation episodes finite
     Case(DynaDQN, "CartPole-v1", dict(
@@ -70,6 +80,12 @@ CASES = [
     Case(MuZero, "CartPole-v1", dict(
         policy_kwargs=dict(net_arch=[16], latent_dim=8), n_simulations=4, batch_size=16, learning_starts=100,
     ), policy="MuZeroPolicy"),
+    # a goal env (Dict observations): HER with imagined goal rollouts
+    Case(MBPO, "GoalPointReach-v0", dict(
+        learning_starts=100, gradient_steps=1, batch_size=32, policy_kwargs=dict(net_arch=[16]),
+        model_kwargs=dict(n_members=3, n_elites=2, hidden_sizes=(16,)), model_fit_kwargs=dict(max_epochs=2),
+        model_train_freq=100, rollouts_per_step=4, epoch_length=100,
+    ), policy="MultiInputPolicy", label="MBPO-HER-GoalPointReach", her_buffer=True),
     Case(Dreamer, "Pendulum-v1", dict(
         policy_kwargs=dict(net_arch=[16], deter_dim=16, n_latents=4, n_classes=4, rssm_hidden_dim=16, embed_dim=8,
                            n_bins=31),
@@ -96,7 +112,15 @@ def probe_obs(model, n=4):
     """The same n observations for every call."""
     space = model.observation_space
     space.seed(0)
-    return np.stack([space.sample() for _ in range(n)])
+    samples = [space.sample() for _ in range(n)]
+    if isinstance(space, gym.spaces.Dict):
+        return {key: np.stack([sample[key] for sample in samples]) for key in space.spaces}
+    return np.stack(samples)
+
+
+def load_env(case) -> dict[str, Any]:
+    """``env=`` for the load() calls that the suite makes without one, where the case needs it (HER)."""
+    return dict(env=make_vec_env(case.env_id, n_envs=1, seed=3)) if case.her_buffer else {}
 
 
 @pytest.mark.parametrize("case", CASES, ids=repr)
@@ -189,6 +213,9 @@ def test_callbacks(case, tmp_path):
     assert checkpoints
     # a model saved mid-run loads and continues
     resumed = case.algo.load(checkpoints[0], env=make_vec_env(case.env_id, n_envs=1, seed=2))
+    if case.her_buffer:
+        steps = checkpoints[0].stem.split("_")[-2]
+        resumed.load_replay_buffer(tmp_path / "ckpt" / f"agent_replay_buffer_{steps}_steps.pkl")
     resumed.learn(50, reset_num_timesteps=False)
     # a callback returning False stops the run
     model = case.make(seed=0)
@@ -208,7 +235,10 @@ def test_interrupted_run_saves_and_loads(case, exc, tmp_path):
     with pytest.raises(exc):
         model.learn(case.steps, callback=RaiseAt(case.steps // 2 + 10, exc))
     model.save(tmp_path / "interrupted.zip")
-    loaded = case.algo.load(tmp_path / "interrupted.zip")
+    if case.her_buffer:
+        with pytest.raises(ValueError, match=r"needs the env at load time.*load\(path, env=env\)"):
+            case.algo.load(tmp_path / "interrupted.zip")
+    loaded = case.algo.load(tmp_path / "interrupted.zip", **load_env(case))
     obs = probe_obs(model)
     assert np.array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
 
@@ -247,7 +277,7 @@ def test_bad_files_give_clear_errors(case, tmp_path):
             if entry != pth[-1]:
                 dst.writestr(entry, src.read(entry))
     with pytest.raises(ValueError, match="lacks parts a saved") as info:
-        case.algo.load(tmp_path / "partial.zip")
+        case.algo.load(tmp_path / "partial.zip", **load_env(case))
     assert "corrupt" not in str(info.value)
     # an env with other spaces: the spaces are named, not corruption
     other = "MountainCar-v0" if isinstance(model.action_space, gym.spaces.Discrete) else "MountainCarContinuous-v0"
