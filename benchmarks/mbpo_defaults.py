@@ -231,7 +231,8 @@ def report(tag: str, command: str, baseline_tag: str | None = None) -> None:
         diagnose_runs(folder / env_id, by_algo["mbpo"])  # diagnostics.png of the runs logged with --diagnostics
     for ax in list(axes.flat)[len(envs):]:
         ax.axis("off")
-    fig.suptitle(f"MBPO class defaults vs SAC (lr 1e-3) at {SAC_FACTOR}x the steps [{tag}]")
+    fig.suptitle(f"MBPO class defaults vs SAC (lr 1e-3) at {SAC_FACTOR}x the steps [{tag}]",
+                 fontsize=12 if len(envs) > 2 else 8)
     fig.tight_layout()
     fig.savefig(RESULTS / f"mbpo_defaults_{tag}.png", dpi=90)
     (RESULTS / f"mbpo_defaults_{tag}.json").write_text(json.dumps(summary, indent=1))
