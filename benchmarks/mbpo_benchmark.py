@@ -256,6 +256,19 @@ def diagnose_runs(folder: Path, runs: list[dict]) -> None:
         plot_run_diagnostics(str(source), str(run_dir / "diagnostics.png"))
 
 
+
+def run_jobs(commands: list[list[str]], jobs: int) -> None:
+    """Run the commands as subprocesses with one torch thread each, at most ``jobs`` at a time; wait for all."""
+    running: list[subprocess.Popen] = []
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for cmd in commands:
+        while len(running) >= jobs:
+            running = [p for p in running if p.poll() is None]
+            time.sleep(1)
+        running.append(subprocess.Popen(cmd, env=env))
+    for p in running:
+        p.wait()
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="InvertedPendulum-v5")
@@ -290,13 +303,8 @@ def main() -> None:
                 json.loads(args.override), args.diagnostics, args.class_defaults,
                 Path(args.checkpoint_dir) if args.checkpoint_dir else None, args.checkpoint_every)
         return
-    jobs = [(a, s) for a in args.algos for s in args.seeds]
-    running: list[subprocess.Popen] = []
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for algo, seed in jobs:
-        while len(running) >= args.jobs:
-            running = [p for p in running if p.poll() is None]
-            time.sleep(1)
+    commands = []
+    for algo, seed in ((a, s) for a in args.algos for s in args.seeds):
         cmd = [sys.executable, __file__, "--env", args.env, "--steps", str(args.steps), "--eval-every",
                str(args.eval_every), "--override", args.override, "--tag", args.tag, "--_run", algo, str(seed)]
         if args.diagnostics:
@@ -305,9 +313,8 @@ def main() -> None:
             cmd.append("--class-defaults")
         if args.checkpoint_dir:
             cmd += ["--checkpoint-dir", args.checkpoint_dir, "--checkpoint-every", str(args.checkpoint_every)]
-        running.append(subprocess.Popen(cmd, env=env))
-    for p in running:
-        p.wait()
+        commands.append(cmd)
+    run_jobs(commands, args.jobs)
 
 
 if __name__ == "__main__":

@@ -32,15 +32,13 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
-import subprocess
 import sys
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
-from mbpo_benchmark import diagnose_runs, first_at, machine  # the same results format as the MBPO-vs-SAC benchmark
+from mbpo_benchmark import diagnose_runs, first_at, machine, run_jobs  # the same results format as the MBPO-vs-SAC benchmark
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -286,19 +284,14 @@ def main() -> None:
     # the longest runs first, so that the last ones to finish are short
     jobs = sorted(((e, a, s) for s in args.seeds for e in args.envs for a in args.algos),
                   key=lambda j: (j[2], j[1] != "mbpo", -budgets[j[0]]))
-    running: list[subprocess.Popen] = []
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    commands = []
     for env_id, algo, seed in jobs:
-        while len(running) >= args.jobs:
-            running = [p for p in running if p.poll() is None]
-            time.sleep(1)
         cmd = [sys.executable, __file__, "--eval-every", str(args.eval_every), "--override", args.override,
                "--tag", args.tag, "--_run", env_id, algo, str(seed)]
         cmd += ["--budget", *args.budget] if args.budget else []
         cmd += ["--diagnostics"] if args.diagnostics else []
-        running.append(subprocess.Popen(cmd, env=env))
-    for p in running:
-        p.wait()
+        commands.append(cmd)
+    run_jobs(commands, args.jobs)
 
 
 if __name__ == "__main__":

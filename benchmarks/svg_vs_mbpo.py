@@ -31,15 +31,13 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import os
-import subprocess
 import sys
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
-from mbpo_benchmark import first_at, machine  # the results format of the MBPO benchmarks
+from mbpo_benchmark import first_at, machine, run_jobs  # the results format of the MBPO benchmarks
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
@@ -211,17 +209,8 @@ def main() -> None:
         run_one(env_id, algo, seed, args.eval_every, folder / f"{algo}_seed{seed}.json", overrides, TASKS[env_id])
         return
     jobs = [(e, a, s) for s in args.seeds for e in args.envs for a in args.algos]
-    running: list[subprocess.Popen] = []
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for env_id, algo, seed in jobs:
-        while len(running) >= args.jobs:
-            running = [p for p in running if p.poll() is None]
-            time.sleep(1)
-        cmd = [sys.executable, __file__, "--eval-every", str(args.eval_every), "--override", args.override,
-               "--tag", args.tag, "--_run", env_id, algo, str(seed)]
-        running.append(subprocess.Popen(cmd, env=env))
-    for p in running:
-        p.wait()
+    run_jobs([[sys.executable, __file__, "--eval-every", str(args.eval_every), "--override", args.override,
+               "--tag", args.tag, "--_run", env_id, algo, str(seed)] for env_id, algo, seed in jobs], args.jobs)
 
 
 if __name__ == "__main__":
