@@ -55,6 +55,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from sb3_mbrl import DiagnosticsCallback, DynaDQN  # noqa: E402
+from sb3_mbrl.common.double_q import attach_double_q  # noqa: E402
 
 ENV_ID = "CartPole-v1"
 SOLVED = 475.0
@@ -159,7 +160,16 @@ def dqn_side(dyna_kwargs: dict[str, Any]) -> dict[str, Any]:
     return {**own, **{k: v for k, v in dyna_kwargs.items() if k in DQN_ARGS}}
 
 
-def make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[str, Any]) -> Any:
+def make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[str, Any], double_q: bool = False) -> Any:
+    """The agent of ``method``; ``double_q``: every arm bootstraps with Double DQN's target (DynaDQN's ``double_q``,
+    :func:`sb3_mbrl.common.double_q.attach_double_q` for SB3's DQN), so that the baselines get the same change."""
+    agent = _make_agent(method, seed, zoo, {**dyna_kwargs, "double_q": True} if double_q else dyna_kwargs)
+    if double_q and not isinstance(agent, DynaDQN):
+        attach_double_q(agent)
+    return agent
+
+
+def _make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[str, Any]) -> Any:
     env = make_vec_env(ENV_ID, n_envs=1, seed=seed)
     params = {k: v for k, v in zoo.items() if k not in ("n_timesteps", "policy")}
     if method == "dqn":
@@ -179,7 +189,7 @@ def make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[st
 
 def run_one(method: str, seed: int, args: argparse.Namespace, zoo: dict[str, Any]) -> dict[str, Any]:
     th.set_num_threads(1)
-    agent = make_agent(method, seed, zoo, args.dyna_kwargs)
+    agent = make_agent(method, seed, zoo, args.dyna_kwargs, args.double_q)
     eval_env = make_vec_env(ENV_ID, n_envs=1, seed=seed + 10_000)
     # the diagnostics run on their own env and RNG streams: the training run is the same with and without them
     diagnostics = DiagnosticsCallback(diagnostics_freq=args.eval_freq, seed=seed, dump=False) if args.diagnostics else None
@@ -319,6 +329,8 @@ def reusable_runs(path: str, settings: dict[str, Any], methods: list[str]) -> li
     for key in BASELINE_KEYS:
         if old["settings"].get(key) != settings[key]:
             raise ValueError(f"--reuse-runs {path}: its {key} {old['settings'].get(key)!r} is not {settings[key]!r}")
+    if old["settings"].get("double_q_all_methods", False) != settings["double_q_all_methods"]:
+        raise ValueError(f"--reuse-runs {path}: its baselines were run with a different --double-q")
     key = "dyna_dqn_and_dqn_matched_dqn_settings"
     matched_ok = old["settings"].get(key) == settings[key]
     if "dqn_matched" in methods and not matched_ok:
@@ -349,6 +361,8 @@ def main() -> None:
     parser.add_argument("--print-evals", action="store_true", help="print every evaluation")
     parser.add_argument("--diagnostics", action="store_true",
                         help="run DiagnosticsCallback every --eval-freq steps; its latest values go into each curve record")
+    parser.add_argument("--double-q", action="store_true",
+                        help="every method (the DQN baselines too) bootstraps with Double DQN's target")
     parser.add_argument("--stop-when-solved", action="store_true", help="quick checks only (curves end early)")
     parser.add_argument("--plot-only", action="store_true")
     parser.add_argument("--reuse-runs", default=None, help="results JSON to take the dqn/dqn_matched runs from")
@@ -384,6 +398,7 @@ def main() -> None:
         zoo_dqn_hyperparams={k: (v if not isinstance(v, float) else float(v)) for k, v in zoo.items()},
         dyna_dqn_overrides={k: v for k, v in args.dyna_kwargs.items() if k != "termination_fn"},
         diagnostics=bool(args.diagnostics),
+        double_q_all_methods=bool(args.double_q),
         dyna_dqn_termination="learned head" if args.learned_termination else "CartPole's known function (registry)",
         dyna_dqn_and_dqn_matched_dqn_settings=dqn_side(args.dyna_kwargs),
         dyna_dqn_model_settings={

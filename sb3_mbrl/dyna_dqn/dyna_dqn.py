@@ -15,6 +15,7 @@ from stable_baselines3.dqn.policies import DQNPolicy, MlpPolicy
 
 from sb3_mbrl.common.buffers import ModelAugmentedReplayBuffer
 from sb3_mbrl.common.callbacks import ImaginationCallback, epsilon_greedy_policy_fn
+from sb3_mbrl.common.double_q import attach_double_q
 from sb3_mbrl.common.model_based import ModelBasedMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn
 from sb3_mbrl.common.utils import check_model_based_spaces
@@ -134,6 +135,9 @@ class DynaDQN(ModelBasedMixin, DQN):
     :param imagined_exploration_rate: epsilon of the epsilon-greedy policy that the imagined rollouts follow (None:
         the agent's current ``exploration_rate``, i.e. the behaviour policy's); e.g. ``exploration_final_eps`` makes
         the imagined n-step returns those of the near-greedy policy DQN is learning rather than of the exploring one
+    :param double_q: bootstrap with Double DQN's target (https://arxiv.org/abs/1509.06461): the online network picks
+        the next action, the target network values it, instead of the target network's max, which overestimates
+        (:class:`~sb3_mbrl.common.double_q.DoubleQTarget`; DQN's ``train()`` is untouched)
     :param verbose: Verbosity level: 0 for no output, 1 for info messages (model fits), 2 for debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.
@@ -186,6 +190,7 @@ class DynaDQN(ModelBasedMixin, DQN):
         imagined_n_steps: int | None = None,
         imagined_first_action: str = "policy",
         imagined_exploration_rate: float | None = None,
+        double_q: bool = False,
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
@@ -224,8 +229,14 @@ class DynaDQN(ModelBasedMixin, DQN):
         if imagined_exploration_rate is not None and not 0.0 <= imagined_exploration_rate <= 1.0:
             raise ValueError(f"DynaDQN: imagined_exploration_rate must be in [0, 1] or None, got {imagined_exploration_rate}")
         self.imagined_exploration_rate = imagined_exploration_rate
+        self.double_q = double_q
         if _init_setup_model:
             self._setup_model()
+
+    def _create_aliases(self) -> None:
+        super()._create_aliases()
+        if getattr(self, "double_q", False):  # files saved before double_q existed load without it
+            attach_double_q(self)
 
     def model_callbacks(self) -> list[BaseCallback]:
         """ModelBasedMixin's schedule, with the imagination's first action and epsilon set by ``imagined_first_action``
