@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 import torch as th
 import yaml
+from rl_zoo3.utils import linear_schedule
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
@@ -163,7 +164,10 @@ def dqn_side(dyna_kwargs: dict[str, Any]) -> dict[str, Any]:
 def make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[str, Any], double_q: bool = False) -> Any:
     """The agent of ``method``; ``double_q``: every arm bootstraps with Double DQN's target (DynaDQN's ``double_q``,
     :func:`sb3_mbrl.common.double_q.attach_double_q` for SB3's DQN), so that the baselines get the same change."""
-    agent = _make_agent(method, seed, zoo, {**dyna_kwargs, "double_q": True} if double_q else dyna_kwargs)
+    kwargs = {**dyna_kwargs, "double_q": True} if double_q else dict(dyna_kwargs)
+    if isinstance(kwargs.get("learning_rate"), str):  # "lin_2.3e-3": the zoo's linear schedule (every arm gets it)
+        kwargs["learning_rate"] = linear_schedule(kwargs["learning_rate"].removeprefix("lin_"))
+    agent = _make_agent(method, seed, zoo, kwargs)
     if double_q and not isinstance(agent, DynaDQN):
         attach_double_q(agent)
     return agent
@@ -352,7 +356,9 @@ def main() -> None:
     parser.add_argument("--total-timesteps", type=int, default=None, help="default: the zoo's n_timesteps (50k)")
     parser.add_argument("--eval-freq", type=int, default=1000)
     parser.add_argument("--n-eval-episodes", type=int, default=10)
-    parser.add_argument("--dyna-kwargs", type=json.loads, default={}, help="JSON dict of DynaDQN overrides")
+    parser.add_argument("--dyna-kwargs", type=json.loads, default={},
+                        help="JSON dict of DynaDQN overrides (DQN arguments among them go to the dqn_matched arms too; "
+                             'a learning_rate "lin_X" is the zoo\'s linear schedule from X)')
     parser.add_argument(
         "--learned-termination", action="store_true",
         help="DynaDQN imagines terminations with its learned head instead of CartPole's known function (ablation)",
