@@ -392,3 +392,136 @@ def test_swingup_model_inputs_are_preprocessed(tmp_path):
     assert tiny(env=env_id, model_kwargs=dict(obs_preprocess=None)).dynamics_model.in_dim == 4 + 1
     with pytest.raises(ValueError, match="obs_preprocess"):
         tiny(env=env_id, model_kwargs=dict(obs_preprocess="sincos"))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Open-loop plans (replan_every) and a single model fit (model_train_freq=None)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_docstrings_list_every_hyperparameter_in_order():
+    import inspect
+    import re
+
+    for cls in (PETS, MPCPolicy):
+        params = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]
+        assert re.findall(r":param (\w+):", cls.__doc__) == params, cls.__name__
+
+
+def test_replan_every_1_is_mpc_as_before():
+    """The default plans at every step, warm-started from the plan shifted by one: the MPC loop written out by hand."""
+    from sb3_mbrl.common.planning import shift_plan, trajectory_objective
+    from sb3_mbrl.pets.policies import _row_seed
+
+    model = tiny(env=AsymmetricBoxEnv(), reward_fn=lambda obs, action, next_obs: next_obs.sum(dim=-1) - action[..., 0])
+    policy = model.policy
+    assert model.replan_every == 1 and policy.replan_every == 1
+    observations = th.as_tensor(np.random.default_rng(1).uniform(-1, 1, size=(4, 1, 2)), dtype=th.float32)
+    state = policy.make_planner_state(7)
+    actions = [policy.plan(obs, state) for obs in observations]
+    assert policy.last_planner_stats["replanned_frac"] == 1.0
+
+    generator = th.Generator().manual_seed(_row_seed(policy.planner_seed, 7, 0))
+    optimizer, plan = policy.make_optimizer(generator), None
+    for obs, action in zip(observations, actions, strict=True):
+        objective = trajectory_objective(policy.dynamics_model, obs[0], n_particles=policy.n_particles,
+                                         propagation=policy.propagation, generator=generator)
+        plan = optimizer.optimize(objective, None if plan is None else shift_plan(plan, optimizer.action_center))
+        assert th.equal(action[0], plan[0])
+
+
+def test_replan_every_k_executes_each_plan_open_loop(monkeypatch):
+    calls = []
+    optimize = CEMOptimizer.optimize
+
+    def counting(self, objective, init_mean=None):
+        calls.append(init_mean)
+        return optimize(self, objective, init_mean)
+
+    monkeypatch.setattr(CEMOptimizer, "optimize", counting)
+    model = tiny(env=AsymmetricBoxEnv(), replan_every=3, reward_fn=lambda obs, action, next_obs: next_obs.sum(dim=-1))
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(6, 2, 2)).astype(np.float32)  # 6 steps of 2 envs
+    starts = [None, None, None, None, np.array([False, True]), None]
+    state, plans, per_step, fracs = None, None, [], []
+    for step in range(6):
+        calls.clear()
+        actions, state = model.predict(obs[step], state=state, episode_start=starts[step])
+        per_step.append(len(calls))
+        fracs.append(model.policy.last_planner_stats["replanned_frac"])
+        if step == 0:
+            plans = [plan.clone() for plan in state.plans]
+        if step in (1, 2):  # the stored plan's actions, in order
+            for row in range(2):
+                assert np.array_equal(actions[row], plans[row][step].numpy())
+        if step == 3:  # replanned, warm-started from the plan shifted by the 3 executed actions
+            assert all(th.equal(init[:2], plans[row][3:]) for row, init in enumerate(calls))
+    # planned at steps 0 and 3 (both envs); env 1's episode restarts at step 4
+    assert per_step == [2, 0, 0, 2, 1, 0]
+    assert fracs == [1.0, 0.0, 0.0, 1.0, 0.5, 0.0]
+    assert state.executed == [3, 2]
+    # state-less predict calls plan every time
+    calls.clear()
+    for _ in range(2):
+        model.predict(obs[0])
+    assert len(calls) == 4
+
+
+def test_replan_every_in_learn_per_env_and_logged():
+    writer = Collect()
+    model = tiny(env=make_vec_env("Pendulum-v1", n_envs=2, seed=0), replan_every=5)
+    model.set_logger(Logger(folder=None, output_formats=[writer]))
+    calls = []
+    plan = model.policy.plan
+
+    def counting_plan(obs, state, deterministic=False):
+        out = plan(obs, state, deterministic)
+        calls.append(model.policy.last_planner_stats["replanned_frac"])
+        return out
+
+    model.policy.plan = counting_plan  # type: ignore[method-assign]
+    model.learn(100, log_interval=None)
+    # 25 random steps of the 2 envs, then 25 planned ones: a plan every 5 steps in each env
+    assert calls == [1.0, 0.0, 0.0, 0.0, 0.0] * 5
+    assert model.model_based_state.n_fits == 1
+    model.logger.dump(model.num_timesteps)
+    record = {k: v for r in writer.records for k, v in r.items()}
+    assert record["planner/replanned_frac"] == pytest.approx(0.2)
+
+
+def test_bad_replan_every():
+    with pytest.raises(ValueError, match=r"replan_every=6\) must be in \[1, horizon=5\]: pass 1 for MPC"):
+        tiny(replan_every=6)
+    with pytest.raises(ValueError, match=r"replan_every=0\) must be in \[1, horizon=5\]"):
+        tiny(replan_every=0)
+    with pytest.raises(ValueError, match="must be an int"):
+        tiny(replan_every=2.5)
+    with pytest.raises(ValueError, match="replan_every must be 1"):
+        PETS("MPCPolicy", "CartPole-v1", planner="mcts", replan_every=2)
+    with pytest.raises(ValueError, match=r"MPCPolicy\(replan_every=9\)"):
+        MPCPolicy(spaces.Box(-1, 1, (2,)), spaces.Box(-1, 1, (1,)), horizon=8, replan_every=9)
+    assert tiny(replan_every=5).policy.replan_every == 5  # = horizon: whole plans open loop
+
+
+def test_replan_every_saved_and_loaded(tmp_path):
+    model = tiny(replan_every=3)
+    model.learn(60)
+    model.save(tmp_path / "pets.zip")
+    loaded = PETS.load(tmp_path / "pets.zip", env=make_vec_env("Pendulum-v1", n_envs=1, seed=3))
+    assert loaded.replan_every == 3 and loaded.policy.replan_every == 3
+    obs = np.stack([model.observation_space.sample() for _ in range(2)])
+    model.policy.reset_planner(planner_seed=11)
+    loaded.policy.reset_planner(planner_seed=11)
+    state_a = state_b = None
+    for _ in range(4):
+        a, state_a = model.predict(obs, state=state_a)
+        b, state_b = loaded.predict(obs, state=state_b)
+        assert np.array_equal(a, b)
+    assert state_b.executed == [1, 1]  # planned at the 1st and 4th call
+
+
+def test_model_train_freq_none_fits_once():
+    model = tiny(env=gym.make("Pendulum-v1", max_episode_steps=15), model_train_freq=None, learning_starts=10)
+    model.learn(50)  # episodes end at 15, 30 and 45: no refit
+    assert model.model_based_state.n_fits == 1 and model._episode_num == 3
+    with pytest.raises(ValueError, match=r"or None \(fit once\)"):
+        tiny(model_train_freq=0)

@@ -34,6 +34,7 @@ from sb3_mbrl.pets.policies import (
     PlannerState,
     _row_seed,
     check_planner_action_space,
+    check_replan_every,
     planning_autocast_dtype,
 )
 
@@ -58,7 +59,13 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
     1. ``learning_starts`` steps of uniformly random actions, then a first model fit on them;
     2. MPC actions from then on, the transitions going to a bounded replay buffer (``buffer_size``);
     3. a refit on the whole buffer every ``model_train_freq`` env steps, or at each episode end with
-       ``model_train_freq=-1`` (the paper's schedule).
+       ``model_train_freq=-1`` (the paper's schedule); ``model_train_freq=None`` fits once and never again.
+
+    The course-notes schemes of model-based RL map onto two options: ``replan_every=k`` executes the first ``k``
+    actions of each plan open loop before planning again (``replan_every=horizon``: whole plans, "Version 1.0"; the
+    default 1 is MPC, "Version 1.5"), and ``model_train_freq=None`` with ``replan_every=horizon`` is "Version 0.5"
+    (random data once, one fit, plans executed without replanning). ``planner/replanned_frac`` logs the fraction of
+    steps and envs that planned. Results: ``benchmarks/results/pets_open_loop.json``.
 
     The reward used for planning is ``reward_fn`` if given, else the known function of the task
     (:mod:`sb3_mbrl.common.tasks`), else the model's learned reward; terminations likewise come from
@@ -109,8 +116,12 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         by ``"mcts"``)
     :param propagation: ``"fixed"`` (TS-infinity), ``"random"`` (TS1) or ``"mean"`` (expectation); None (default):
         ``"fixed"``, or ``"mean"`` for ``"mcts"`` (its only choice)
+    :param replan_every: env steps between plans, in ``[1, horizon]``: 1 (default) is MPC (plan at every step,
+        execute the first action); ``k > 1`` executes the first ``k`` actions of each plan open loop (per env; an
+        episode start plans afresh); must be 1 for ``"mcts"``
     :param learning_starts: env steps of uniformly random actions before the first model fit
-    :param model_train_freq: env steps between model fits after the first; -1 fits at the end of every episode
+    :param model_train_freq: env steps between model fits after the first; -1 fits at the end of every episode;
+        None fits once (after ``learning_starts``) and never refits
     :param buffer_size: capacity of the transition storage the model is fitted on (an SB3 ``ReplayBuffer``)
     :param reward_fn: ``f(obs, action, next_obs) -> (batch,)`` reward for planning (env-unit actions); default:
         the task's known reward function, else the learned reward
@@ -152,8 +163,9 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         horizon: int = 15,
         n_particles: int = 20,
         propagation: str | None = None,
+        replan_every: int = 1,
         learning_starts: int = 200,
-        model_train_freq: int = -1,
+        model_train_freq: int | None = -1,
         buffer_size: int = 1_000_000,
         reward_fn: RewardFn | str | None = None,
         termination_fn: TerminationFn | str | None = None,
@@ -176,10 +188,12 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
                 check_planner_action_space(env.action_space, planner, "PETS")
             kind = "discrete" if isinstance(env.action_space, spaces.Discrete) else "continuous"
             check_model_based_spaces(env.observation_space, env.action_space, "PETS", kind=kind)
-        if model_train_freq == 0 or model_train_freq < -1:
+        if model_train_freq is not None and (model_train_freq == 0 or model_train_freq < -1):
             raise ValueError(
-                f"model_train_freq must be a positive number of env steps, or -1 (episode ends), got {model_train_freq}"
+                f"model_train_freq must be a positive number of env steps, -1 (episode ends) or None (fit once), got "
+                f"{model_train_freq}"
             )
+        check_replan_every(replan_every, horizon, planner, "PETS")
         model_kwargs = resolve_model_kwargs("PETS", model_kwargs, self.MODEL_DEFAULTS, MPC_RESERVED)
         model_fit_kwargs = resolve_model_fit_kwargs("PETS", model_fit_kwargs, self.MODEL_FIT_DEFAULTS)
         preprocess = model_kwargs.get("obs_preprocess")
@@ -207,6 +221,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         self.horizon = horizon
         self.n_particles = n_particles
         self.propagation = propagation
+        self.replan_every = replan_every
         self.learning_starts = learning_starts
         self.model_train_freq = model_train_freq
         self.buffer_size = buffer_size
@@ -276,6 +291,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
             horizon=self.horizon,
             n_particles=self.n_particles,
             propagation=self.propagation,
+            replan_every=self.replan_every,
             planning_dtype=self.planning_dtype,
             planner_seed=self._planner_seed,
             device=self.device,
@@ -413,6 +429,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
             return False
         if self.model_based_state.n_fits == 0 and self.model_based_state.n_fit_failures == 0:
             return True
+        if self.model_train_freq is None:  # fit once; a first fit that failed is retried at episode ends
+            return self.model_based_state.n_fits == 0 and bool(np.any(dones))
         if self.model_train_freq > 0:
             return self._steps_since_fit >= self.model_train_freq
         return bool(np.any(dones))

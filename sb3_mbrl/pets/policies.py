@@ -138,11 +138,39 @@ def _row_seed(base_seed: int, stream: int, row: int, extra: int = 0) -> int:
     return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
 
 
+def check_replan_every(replan_every: int, horizon: int, planner: str, name: str = "PETS") -> None:
+    """
+    Raise one ``ValueError`` naming the fix unless ``replan_every`` is an integer in ``[1, horizon]`` (and 1 for tree
+    search, which returns one action, not a plan).
+    """
+    if isinstance(replan_every, bool) or not isinstance(replan_every, (int, np.integer)):
+        raise ValueError(f"{name}(replan_every=...) must be an int in [1, horizon], got {replan_every!r}")
+    if planner in TREE_PLANNERS and replan_every != 1:
+        raise ValueError(
+            f"{name}(planner={planner!r}) plans one action per search, not a sequence: replan_every must be 1, got "
+            f"{replan_every}"
+        )
+    if not 1 <= replan_every <= horizon:
+        raise ValueError(
+            f"{name}(replan_every={replan_every}) must be in [1, horizon={horizon}]: pass 1 for MPC (replan at every "
+            f"step) up to horizon={horizon} (execute each whole plan open loop), or raise horizon"
+        )
+
+
+def _shift_plan_by(plan: th.Tensor, steps: int, fill: float | th.Tensor) -> th.Tensor:
+    """:func:`shift_plan` ``steps`` times: the warm start after executing the first ``steps`` actions of ``plan``."""
+    for _ in range(steps):
+        plan = shift_plan(plan, fill)
+    return plan
+
+
 class PlannerState:
     """
     The warm-start memory of :class:`MPCPolicy` for a batch of environments: per env, one trajectory optimiser
-    (with its own seeded torch generator and any memory of its own, such as iCEM's shifted elites) and the last
-    plan, shifted by one step to initialise the next optimisation. With ``planner="mcts"`` a row holds its generator
+    (with its own seeded torch generator and any memory of its own, such as iCEM's shifted elites), the last
+    plan, shifted by the steps executed from it to initialise the next optimisation, and how many of its actions
+    were executed (``executed``: with ``replan_every > 1`` the next actions come from the plan until
+    ``replan_every`` of them are executed). With ``planner="mcts"`` a row holds its generator
     only: each search starts a new tree (a learned model's predicted child is not the real next state, so no subtree
     is kept), its random numbers drawn from the row's generator.
 
@@ -157,6 +185,7 @@ class PlannerState:
         self.optimizers: list[TrajectoryOptimizer] = []
         self.generators: list[th.Generator] = []
         self.plans: list[th.Tensor | None] = []
+        self.executed: list[int] = []
 
     def __len__(self) -> int:
         return len(self.generators)
@@ -173,6 +202,7 @@ class PlannerState:
         else:
             self.optimizers = [self.policy.make_optimizer(gen) for gen in self.generators]
         self.plans = [None] * n_rows
+        self.executed = [0] * n_rows
 
     def _seed(self, row: int) -> int:
         return _row_seed(self.policy.planner_seed, self.stream, row)
@@ -185,6 +215,7 @@ class PlannerState:
         """Forget the warm start (and the optimisers' own memory) of ``rows`` (default: all), e.g. at episode starts."""
         for row in range(len(self)) if rows is None else rows:
             self.plans[int(row)] = None
+            self.executed[int(row)] = 0
             if self.optimizers:
                 self.optimizers[int(row)].reset()
 
@@ -212,6 +243,14 @@ class MPCPolicy(BasePolicy):
     optimisation starts from the previous plan shifted by one step (warm start). Actions always lie inside the
     action space's bounds; they are in the env's own units (no rescaling), and so are the actions given to
     ``reward_fn`` and ``termination_fn``.
+
+    Open-loop plans (``replan_every=k > 1``, the "Version 1.0" of model-based RL course notes, where Version 1.5 is
+    MPC): the first ``k`` actions of each plan are executed one per step without replanning, then the policy plans
+    again from the state reached (warm-started from the plan shifted by ``k`` steps). ``replan_every=horizon``
+    executes whole plans open loop. Each env of a batch keeps its own plan and counter, and an episode start
+    (``episode_start``, a reset in ``PETS.learn``) forgets them. The plan lives in the warm-start memory: a
+    state-less ``predict`` (``state=None``) plans at every call; pass the returned state back (``evaluate_policy``
+    does) to execute the stored plan. Benchmark: ``benchmarks/pets_open_loop.py``.
 
     The policy owns the dynamics model (``self.dynamics_model``, in its ``state_dict``: weights, normalisers and
     elite indices travel with ``save``/``load``) and has no trainable parameters of its own. The model is fitted
@@ -261,6 +300,9 @@ class MPCPolicy(BasePolicy):
     :param propagation: ``"fixed"`` (TS-infinity: each particle keeps one elite), ``"random"`` (TS1) or
         ``"mean"`` (the elites' mean, no sampling); None: ``"fixed"``, or ``"mean"`` for ``"mcts"`` (the only choice
         there: a tree node is one predicted state)
+    :param replan_every: plan every ``replan_every`` steps and execute the plan's actions in between (open loop);
+        1 (default): MPC, a new plan at every step and only its first action executed; at most ``horizon``; 1 for
+        ``"mcts"``
     :param planning_dtype: None / ``"float32"``, or ``"bfloat16"`` / ``"float16"`` to run the model's matmuls under
         ``torch.autocast`` while planning (states and returns stay float32)
     :param planner_seed: seed of the planners' random generators (one generator per env and per memory)
@@ -286,6 +328,7 @@ class MPCPolicy(BasePolicy):
         horizon: int = 15,
         n_particles: int = 20,
         propagation: str | None = None,
+        replan_every: int = 1,
         planning_dtype: str | None = None,
         planner_seed: int = 0,
         device: th.device | str = "auto",
@@ -313,6 +356,7 @@ class MPCPolicy(BasePolicy):
             raise ValueError(f"n_particles must be >= 1, got {n_particles}")
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
+        check_replan_every(replan_every, horizon, planner, "MPCPolicy")
         model_kwargs = resolve_model_kwargs("MPCPolicy", model_kwargs, self.MODEL_DEFAULTS, MPC_RESERVED)
         n_elites = model_kwargs.get("n_elites", MODEL_SIGNATURE_DEFAULTS["n_elites"])
         planner_kwargs = dict(planner_kwargs or {})
@@ -346,6 +390,7 @@ class MPCPolicy(BasePolicy):
         self.horizon = horizon
         self.n_particles = n_particles
         self.propagation = propagation
+        self.replan_every = int(replan_every)
         self.planning_dtype = planning_dtype
         self.planner_seed = int(planner_seed)
         self._device = get_device(device)
@@ -396,6 +441,7 @@ class MPCPolicy(BasePolicy):
             horizon=self.horizon,
             n_particles=self.n_particles,
             propagation=self.propagation,
+            replan_every=self.replan_every,
             planning_dtype=self.planning_dtype,
             planner_seed=self.planner_seed,
             device=self._device,
@@ -434,7 +480,9 @@ class MPCPolicy(BasePolicy):
         """
         One MPC step for a batch of observations: one optimisation per row, warm-started from that row's
         shifted previous plan in ``state``, which then holds the new plans (``planner="mcts"``: one tree search per
-        row).
+        row). With ``replan_every > 1`` a row whose plan has actions left to execute (fewer than ``replan_every``
+        executed) takes the next one instead, without optimising; ``last_planner_stats["replanned_frac"]`` is the
+        fraction of rows that planned.
 
         :param observation: ``(batch, obs_dim)`` observations
         :param state: the warm-start memory (resized to the batch if needed)
@@ -453,10 +501,20 @@ class MPCPolicy(BasePolicy):
             return self._plan_search(obs, state, deterministic, start)
         actions = []
         stats: dict[str, float] = {}
+        replanned = [
+            row for row in range(obs.shape[0]) if state.plans[row] is None or state.executed[row] >= self.replan_every
+        ]
         for row in range(obs.shape[0]):
-            optimizer = state.optimizers[row]
             previous = state.plans[row]
-            init_mean = shift_plan(previous, optimizer.action_center) if previous is not None else None
+            if row not in replanned:  # open loop: the next action of the stored plan
+                assert previous is not None
+                actions.append(previous[state.executed[row]])
+                state.executed[row] += 1
+                continue
+            optimizer = state.optimizers[row]
+            init_mean = None
+            if previous is not None:  # shifted by the actions executed from it (1 with MPC)
+                init_mean = _shift_plan_by(previous, state.executed[row], optimizer.action_center)
             objective = trajectory_objective(
                 self.dynamics_model,
                 obs[row],
@@ -467,9 +525,11 @@ class MPCPolicy(BasePolicy):
             )
             plan = optimizer.optimize(objective, init_mean)
             state.plans[row] = plan
+            state.executed[row] = 1
             actions.append(plan[0])
             for key, value in optimizer.last_stats.items():
-                stats[key] = stats.get(key, 0.0) + value / obs.shape[0]
+                stats[key] = stats.get(key, 0.0) + value / len(replanned)
+        stats["replanned_frac"] = len(replanned) / obs.shape[0]
         stats["time_s"] = time.perf_counter() - start
         self.last_planner_stats = stats
         return th.stack(actions)
