@@ -38,23 +38,17 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
 import torch as th
+from mbpo_benchmark import machine as mbpo_machine  # the results format of the MBPO benchmarks
 
 from sb3_mbrl import PETS, MPCPolicy
 from sb3_mbrl.common import tasks
+from sb3_mbrl.common.models.dynamics import ModelSample  # what the planners take from a model
 
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-class Sample(NamedTuple):
-    next_obs: th.Tensor
-    reward: th.Tensor
-    terminated: th.Tensor
-    disagreement: th.Tensor | None
 
 
 class PendulumDynamics(th.nn.Module):
@@ -71,7 +65,7 @@ class PendulumDynamics(th.nn.Module):
         theta = theta + thdot * self.dt
         next_obs = th.stack([th.cos(theta), th.sin(theta), thdot], dim=-1)
         reward = tasks.pendulum_reward(obs, action, next_obs)
-        return Sample(next_obs, reward, th.zeros_like(reward, dtype=th.bool), None)
+        return ModelSample(next_obs, reward, th.zeros_like(reward, dtype=th.bool), None)
 
 
 def check_dynamics() -> float:
@@ -135,8 +129,8 @@ def modes(horizon: int, episode_steps: int) -> dict[str, tuple[int, int]]:
 
 
 def machine() -> dict:
-    return {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
-            "torch": th.__version__, "threads": th.get_num_threads(), "python": platform.python_version(),
+    """The MBPO benchmarks' machine record, with the Python version and the load average."""
+    return {**mbpo_machine(), "python": platform.python_version(),
             "loadavg": os.getloadavg() if hasattr(os, "getloadavg") else None}
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -21,6 +20,7 @@ import torch as th
 import sb3_mbrl.common.envs  # noqa: F401 (registers the ids)
 from sb3_mbrl.common import tasks
 from sb3_mbrl.common.envs.cartpole import CartPoleContinuousEnv, CartPoleSwingUpEnv
+from sb3_mbrl.common.models.dynamics import ModelSample  # what the planners take from a model
 from sb3_mbrl.common.planning import (
     CEMOptimizer,
     ICEMOptimizer,
@@ -29,13 +29,6 @@ from sb3_mbrl.common.planning import (
     shift_plan,
     trajectory_objective,
 )
-
-
-class Sample(NamedTuple):
-    next_obs: th.Tensor
-    reward: th.Tensor
-    terminated: th.Tensor
-    disagreement: th.Tensor | None
 
 
 class BalanceDynamics:
@@ -55,7 +48,7 @@ class BalanceDynamics:
         next_obs = th.stack(
             [x + e.tau * x_dot, x_dot + e.tau * x_acc, theta + e.tau * theta_dot, theta_dot + e.tau * theta_acc], dim=-1
         )
-        return Sample(next_obs, th.ones_like(x), tasks.cartpole_continuous_termination(obs, action, next_obs), None)
+        return ModelSample(next_obs, th.ones_like(x), tasks.cartpole_continuous_termination(obs, action, next_obs), None)
 
 
 class SwingUpDynamics:
@@ -87,7 +80,7 @@ class SwingUpDynamics:
             x_dot = th.where(out & (s[..., 2] * s[..., 0] > 0), th.zeros_like(x), s[..., 2])
             s = th.stack([x, s[..., 1], x_dot, s[..., 3]], dim=-1)
         reward = tasks.cartpole_swingup_reward(obs, action, s)
-        return Sample(s, reward, th.zeros_like(reward, dtype=th.bool), None)
+        return ModelSample(s, reward, th.zeros_like(reward, dtype=th.bool), None)
 
 
 TASKS = {
