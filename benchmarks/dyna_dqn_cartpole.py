@@ -1,7 +1,10 @@
 """
 DynaDQN vs SB3 DQN on CartPole-v1 (rl-zoo DQN hyperparameters), evaluated deterministically every 1,000 env steps.
+``--env Acrobot-v1`` / ``MountainCar-v0`` runs the same comparison on another of the zoo's DQN tasks (solved at
+Gymnasium's reward threshold, -100 / -110), and ``--sticky-actions P`` makes the task stochastic: Gymnasium's
+``StickyAction`` wrapper repeats the previous action with probability P, in training and evaluation.
 
-Methods (all with the rl-zoo's CartPole-v1 DQN hyperparameters, read from rl_zoo3's dqn.yml):
+Methods (all with the rl-zoo's DQN hyperparameters for the task, read from rl_zoo3's dqn.yml):
 
 - ``dqn``: SB3 DQN exactly as in the zoo (``gradient_steps=128`` per ``train_freq=256`` env steps);
 - ``dyna_dqn``: :class:`sb3_mbrl.DynaDQN` with its defaults, i.e. the zoo's DQN settings except its own
@@ -15,7 +18,7 @@ Methods (all with the rl-zoo's CartPole-v1 DQN hyperparameters, read from rl_zoo
 - ``dqn_matched_nstep`` (not in the default set): ``dqn_matched`` with SB3's n-step returns over the real replay
   buffer, n = DynaDQN's ``imagined_n_steps``: the model-free counterpart of imagined n-step returns.
 
-Metric: env steps until the mean deterministic return over ``--n-eval-episodes`` episodes is >= 475 on three
+Metric: env steps until the mean deterministic return over ``--n-eval-episodes`` episodes is >= 475 (CartPole) on three
 consecutive evaluations (the step of the third one). Results go to a JSON file (per-seed curves, steps to solve
 per seed and median, gradient updates at each evaluation, settings, command, machine) and a PNG.
 
@@ -36,6 +39,7 @@ evaluation record; they run on their own env and RNG streams, so the curves are 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import inspect
 import json
@@ -48,6 +52,7 @@ from typing import Any
 import numpy as np
 import torch as th
 import yaml
+from gymnasium.wrappers import StickyAction
 from rl_zoo3.utils import linear_schedule
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import BaseCallback
@@ -58,19 +63,41 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from sb3_mbrl import DiagnosticsCallback, DynaDQN  # noqa: E402
 from sb3_mbrl.common.double_q import attach_double_q  # noqa: E402
 
-ENV_ID = "CartPole-v1"
-SOLVED = 475.0
 CONSECUTIVE = 3
+# the solved threshold of each task: CartPole-v1's 475 (the zoo's and the issue's), else Gymnasium's reward_threshold
+SOLVED_AT = {"CartPole-v1": 475.0, "Acrobot-v1": -100.0, "MountainCar-v0": -110.0}
+
+
+@dataclasses.dataclass
+class Task:
+    """The task of this run (set once by ``main``): env id, solved threshold and the optional sticky actions."""
+
+    env_id: str = "CartPole-v1"
+    solved: float = 475.0
+    sticky_actions: float = 0.0  # gymnasium.wrappers.StickyAction's repeat probability, training and evaluation
+
+    def make_env(self, seed: int) -> Any:
+        if self.sticky_actions > 0:
+            return make_vec_env(self.env_id, n_envs=1, seed=seed, wrapper_class=StickyAction,
+                                wrapper_kwargs=dict(repeat_action_probability=self.sticky_actions))
+        return make_vec_env(self.env_id, n_envs=1, seed=seed)
+
+    @property
+    def name(self) -> str:
+        return self.env_id + (f" (sticky actions p={self.sticky_actions:g})" if self.sticky_actions > 0 else "")
+
+
+TASK = Task()
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def zoo_hyperparams() -> dict[str, Any]:
-    """The rl-zoo's DQN hyperparameters for CartPole-v1 (policy, n_timesteps and policy_kwargs parsed)."""
+    """The rl-zoo's DQN hyperparameters for the task (policy, n_timesteps and policy_kwargs parsed)."""
     import rl_zoo3
 
     path = os.path.join(os.path.dirname(rl_zoo3.__file__), "hyperparams", "dqn.yml")
     with open(path) as f:
-        params = dict(yaml.load(f, Loader=yaml.UnsafeLoader)[ENV_ID])  # the zoo's files use !!float tags
+        params = dict(yaml.load(f, Loader=yaml.UnsafeLoader)[TASK.env_id])  # the zoo's files use !!float tags
     params["policy_kwargs"] = eval(params["policy_kwargs"], {"dict": dict})  # the zoo stores "dict(net_arch=...)"
     return params
 
@@ -116,10 +143,10 @@ class PeriodicEval(BaseCallback):
 
 
 def steps_to_solve(records: list[dict[str, float]], key: str = "timesteps") -> int | None:
-    """``key`` at the third of the first three consecutive evaluations with mean return >= SOLVED."""
+    """``key`` at the third of the first three consecutive evaluations with mean return >= the solved threshold."""
     run = 0
     for rec in records:
-        run = run + 1 if rec["mean_return"] >= SOLVED else 0
+        run = run + 1 if rec["mean_return"] >= TASK.solved else 0
         if run >= CONSECUTIVE:
             return int(rec[key])
     return None
@@ -136,13 +163,13 @@ def median_steps(values: list[int | None]) -> float | None:
 
 def dyna_dqn_setting(name: str, dyna_kwargs: dict[str, Any]) -> Any:
     """A DynaDQN hyperparameter as the benchmark uses it: the override, else DynaDQN's default (resolved as DynaDQN
-    resolves it on CartPole-v1 where the default is None, e.g. ``rollout_schedule``)."""
+    resolves it on the task where the default is None, e.g. ``rollout_schedule``)."""
     if name in dyna_kwargs and name not in ("model_kwargs", "model_fit_kwargs"):
         return dyna_kwargs[name]
     default = inspect.signature(DynaDQN.__init__).parameters[name].default
     if default is None and name in ("rollout_schedule", "imagined_n_steps", "model_kwargs", "model_fit_kwargs"):
         # resolved by DynaDQN (the model settings: the user's merged over the class defaults)
-        agent = DynaDQN("MlpPolicy", ENV_ID, device="cpu", **{k: v for k, v in dyna_kwargs.items() if k not in DQN_ARGS})
+        agent = DynaDQN("MlpPolicy", TASK.env_id, device="cpu", **{k: v for k, v in dyna_kwargs.items() if k not in DQN_ARGS})
         value = getattr(agent, name)
         if isinstance(value, dict):
             return {k: list(v) if isinstance(v, tuple) else v for k, v in value.items()}
@@ -174,7 +201,7 @@ def make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[st
 
 
 def _make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[str, Any]) -> Any:
-    env = make_vec_env(ENV_ID, n_envs=1, seed=seed)
+    env = TASK.make_env(seed)
     params = {k: v for k, v in zoo.items() if k not in ("n_timesteps", "policy")}
     if method == "dqn":
         return DQN(zoo["policy"], env, seed=seed, device="cpu", **params)
@@ -194,7 +221,7 @@ def _make_agent(method: str, seed: int, zoo: dict[str, Any], dyna_kwargs: dict[s
 def run_one(method: str, seed: int, args: argparse.Namespace, zoo: dict[str, Any]) -> dict[str, Any]:
     th.set_num_threads(1)
     agent = make_agent(method, seed, zoo, args.dyna_kwargs, args.double_q)
-    eval_env = make_vec_env(ENV_ID, n_envs=1, seed=seed + 10_000)
+    eval_env = TASK.make_env(seed + 10_000)
     # the diagnostics run on their own env and RNG streams: the training run is the same with and without them
     diagnostics = DiagnosticsCallback(diagnostics_freq=args.eval_freq, seed=seed, dump=False) if args.diagnostics else None
     callback = PeriodicEval(eval_env, args.eval_freq, args.n_eval_episodes, verbose_evals=args.print_evals,
@@ -265,12 +292,12 @@ def plot(results: dict[str, Any], path: str) -> None:
             y = np.median([[c["mean_return"] for c in r["curve"][:n]] for r in runs], axis=0)
             ax.plot(x, y, color=colors[method], lw=2.2, label=f"{labels[method]} (median of {len(runs)})")
     for ax, xlabel in zip(axes, ("env steps (thousands)", "gradient updates (thousands)"), strict=True):
-        ax.axhline(SOLVED, color="grey", ls="--", lw=0.8)
+        ax.axhline(TASK.solved, color="grey", ls="--", lw=0.8)
         ax.set_xlabel(xlabel)
         ax.set_ylabel(f"mean deterministic return ({results['settings']['n_eval_episodes']} episodes)")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="lower right", fontsize=8)
-    axes[0].set_title("CartPole-v1: return vs env steps (thin: seeds)")
+    axes[0].set_title(f"{TASK.name}: return vs env steps (thin: seeds)")
     axes[1].set_title("return vs gradient updates")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -297,7 +324,7 @@ def plot_diagnostics(results: dict[str, Any], path: str) -> None:
 
         ax = axes[0, col]
         ax.plot(steps, [c["mean_return"] for c in r["curve"]], color="k")
-        ax.axhline(SOLVED, color="grey", ls="--", lw=0.8)
+        ax.axhline(TASK.solved, color="grey", ls="--", lw=0.8)
         ax.set_title(f"{r['method']} seed {r['seed']}")
         ax.set_ylabel("eval return")
         ax = axes[1, col]
@@ -322,7 +349,9 @@ def plot_diagnostics(results: dict[str, Any], path: str) -> None:
 
 
 # settings a baseline's run depends on (a reused run must agree on all of them)
-BASELINE_KEYS = ("env_id", "total_timesteps", "eval_freq", "n_eval_episodes", "eval_env_seed", "zoo_dqn_hyperparams")
+BASELINE_KEYS = (
+    "env_id", "sticky_actions", "total_timesteps", "eval_freq", "n_eval_episodes", "eval_env_seed", "zoo_dqn_hyperparams",
+)
 
 
 def reusable_runs(path: str, settings: dict[str, Any], methods: list[str]) -> list[dict[str, Any]]:
@@ -331,8 +360,9 @@ def reusable_runs(path: str, settings: dict[str, Any], methods: list[str]) -> li
     with open(path) as f:
         old = json.load(f)
     for key in BASELINE_KEYS:
-        if old["settings"].get(key) != settings[key]:
-            raise ValueError(f"--reuse-runs {path}: its {key} {old['settings'].get(key)!r} is not {settings[key]!r}")
+        theirs = old["settings"].get(key, 0.0 if key == "sticky_actions" else None)  # older files: no sticky actions
+        if theirs != settings[key]:
+            raise ValueError(f"--reuse-runs {path}: its {key} {theirs!r} is not {settings[key]!r}")
     if old["settings"].get("double_q_all_methods", False) != settings["double_q_all_methods"]:
         raise ValueError(f"--reuse-runs {path}: its baselines were run with a different --double-q")
     key = "dyna_dqn_and_dqn_matched_dqn_settings"
@@ -351,9 +381,15 @@ def reusable_runs(path: str, settings: dict[str, Any], methods: list[str]) -> li
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="CartPole-v1", choices=sorted(SOLVED_AT),
+                        help="the task (the zoo's DQN hyperparameters for it); solved at CartPole's 475, else Gymnasium's "
+                             "reward_threshold")
+    parser.add_argument("--sticky-actions", type=float, default=0.0,
+                        help="repeat the previous action with this probability (gymnasium.wrappers.StickyAction, "
+                             "training and evaluation envs): a stochastic variant of the task")
     parser.add_argument("--methods", nargs="+", default=["dqn", "dyna_dqn", "dqn_matched"])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    parser.add_argument("--total-timesteps", type=int, default=None, help="default: the zoo's n_timesteps (50k)")
+    parser.add_argument("--total-timesteps", type=int, default=None, help="default: the zoo's n_timesteps (CartPole 50k)")
     parser.add_argument("--eval-freq", type=int, default=1000)
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--dyna-kwargs", type=json.loads, default={},
@@ -361,9 +397,10 @@ def main() -> None:
                              'a learning_rate "lin_X" is the zoo\'s linear schedule from X)')
     parser.add_argument(
         "--learned-termination", action="store_true",
-        help="DynaDQN imagines terminations with its learned head instead of CartPole's known function (ablation)",
+        help="DynaDQN imagines terminations with its learned head instead of the task's known function (ablation)",
     )
-    parser.add_argument("--out", default=os.path.join(HERE, "results", "dyna_dqn_cartpole.json"))
+    parser.add_argument("--out", default=None,
+                        help="results JSON (default: results/dyna_dqn_cartpole.json, or dyna_dqn_<env>[_sticky<p>].json)")
     parser.add_argument("--print-evals", action="store_true", help="print every evaluation")
     parser.add_argument("--diagnostics", action="store_true",
                         help="run DiagnosticsCallback every --eval-freq steps; its latest values go into each curve record")
@@ -375,6 +412,11 @@ def main() -> None:
     parser.add_argument("--check-reuse", type=int, nargs="*", default=[],
                         help="seeds whose reused baseline runs are retrained and compared (must be identical)")
     args = parser.parse_args()
+    TASK.env_id, TASK.solved, TASK.sticky_actions = args.env, SOLVED_AT[args.env], args.sticky_actions
+    if args.out is None:
+        stem = "cartpole" if args.env == "CartPole-v1" else args.env.split("-")[0].lower()
+        stem += f"_sticky{args.sticky_actions:g}" if args.sticky_actions > 0 else ""
+        args.out = os.path.join(HERE, "results", f"dyna_dqn_{stem}.json")
     if args.learned_termination:
         args.dyna_kwargs["learn_termination"] = True
     zoo = zoo_hyperparams()
@@ -391,21 +433,24 @@ def main() -> None:
         plot(results, png)
         return
     results["settings"] = dict(
-        env_id=ENV_ID,
+        env_id=TASK.env_id,
+        sticky_actions=TASK.sticky_actions,
         methods=args.methods,
         seeds=args.seeds,
         total_timesteps=args.total_timesteps,
         eval_freq=args.eval_freq,
         n_eval_episodes=args.n_eval_episodes,
         eval_env_seed="seed + 10000",
-        solved_threshold=SOLVED,
+        solved_threshold=TASK.solved,
         consecutive_evals=CONSECUTIVE,
-        metric="env steps (and gradient updates) at the third of the first three consecutive evaluations >= 475",
+        metric=f"env steps (and gradient updates) at the third of the first three consecutive evaluations >= {TASK.solved:g}",
         zoo_dqn_hyperparams={k: (v if not isinstance(v, float) else float(v)) for k, v in zoo.items()},
         dyna_dqn_overrides={k: v for k, v in args.dyna_kwargs.items() if k != "termination_fn"},
         diagnostics=bool(args.diagnostics),
         double_q_all_methods=bool(args.double_q),
-        dyna_dqn_termination="learned head" if args.learned_termination else "CartPole's known function (registry)",
+        dyna_dqn_termination=(
+            "learned head" if args.learned_termination else f"{TASK.env_id.split('-')[0]}'s known function (registry)"
+        ),
         dyna_dqn_and_dqn_matched_dqn_settings=dqn_side(args.dyna_kwargs),
         dyna_dqn_model_settings={
             k: dyna_dqn_setting(k, args.dyna_kwargs)
