@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
@@ -189,6 +190,7 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
             learn_termination=learn_termination,
             termination_fn=BufferActionAdapter(fn, self.action_space) if fn is not None else None,  # type: ignore[attr-defined]
             reward_fn=BufferActionAdapter(self.reward_fn, self.action_space) if self.reward_fn is not None else None,  # type: ignore[attr-defined]
+            actions_rescaled=isinstance(self.action_space, spaces.Box),  # type: ignore[attr-defined]
             device=self.device,  # type: ignore[attr-defined]
         )
 

@@ -73,12 +73,12 @@ def reparameterized_step(
         eps = th.randn(pred.shape, generator=generator, device=gen_device).to(model.device)
         pred = pred + th.exp(0.5 * logvar) * model.target_normalizer.std * eps
     obs_t = model.encode_obs(obs)
-    next_obs = obs_t + pred[:, : model.obs_dim]
     act_t = model.encode_action(action)
+    next_obs = model.next_obs_of(obs_t, act_t, pred[:, : model.delta_dim])
     if model.reward_fn is not None:
         reward = model.reward_fn(obs_t, act_t, next_obs).reshape(-1).float()
     else:
-        reward = pred[:, model.obs_dim]
+        reward = pred[:, model.delta_dim]
     with th.no_grad():
         if model.termination_fn is not None:
             terminal = model.termination_fn(obs_t, act_t, next_obs).reshape(-1).float()

@@ -140,4 +140,5 @@ OFF_POLICY_RESERVED: dict[str, str] = {
     "learn_termination": "use the algorithm's learn_termination argument",
     "termination_fn": "use the algorithm's termination_fn argument",
     "reward_fn": "use the algorithm's reward_fn argument",
+    "actions_rescaled": "the algorithm sets it (SB3's off-policy agents store Box actions rescaled to [-1, 1])",
 }

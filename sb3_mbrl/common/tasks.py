@@ -53,6 +53,26 @@ def task_key(env_or_id: gym.Env | str | None) -> str | None:
     return re.sub(r"-v\d+$", "", env_id)
 
 
+def observation_is_reshaped(env: gym.Env) -> bool:
+    """
+    Whether a wrapper changed the shape of the env's observations (a history window, masked velocities, a flattened
+    Dict): the task's known functions, written for the env's own layout, do not apply to them.
+    """
+    unwrapped = getattr(env, "unwrapped", env)
+    outer = getattr(env, "observation_space", None)
+    inner = getattr(unwrapped, "observation_space", None)
+    if outer is None or inner is None:
+        return False
+    return outer.shape != inner.shape or type(outer) is not type(inner)
+
+
+def _layout_key(env_or_id: gym.Env | str | None) -> str | None:
+    """:func:`task_key`, or None for an env whose observations a wrapper reshaped (no known function fits them)."""
+    if isinstance(env_or_id, gym.Env) and observation_is_reshaped(env_or_id):
+        return None
+    return task_key(env_or_id)
+
+
 def _registry_key(key: str, fn: object, what: str) -> str:
     """A registry key from a task key or a full env id (``"MyEnv-v0"`` and ``"MyEnv"`` are the same task)."""
     if not isinstance(key, str) or not key:
@@ -83,19 +103,21 @@ def get_obs_preprocess(env_or_id: gym.Env | str | None) -> ObsPreprocessFn | Non
 
     Registered for tasks whose observation holds an unwrapped angle that the model reads better as sine and cosine.
     """
-    key = task_key(env_or_id)
+    key = _layout_key(env_or_id)
     return _OBS_PREPROCESS_FNS.get(key) if key is not None else None
 
 
 def get_termination_fn(env_or_id: gym.Env | str | None) -> TerminationFn | None:
-    """The known termination function of a task, or None if the task is unknown."""
-    key = task_key(env_or_id)
+    """The known termination function of a task, or None if the task is unknown (or, for an env, if a wrapper
+    reshaped its observations: :func:`observation_is_reshaped`)."""
+    key = _layout_key(env_or_id)
     return _TERMINATION_FNS.get(key) if key is not None else None
 
 
 def get_reward_fn(env_or_id: gym.Env | str | None) -> RewardFn | None:
-    """The known reward function of a task, or None if the task is unknown."""
-    key = task_key(env_or_id)
+    """The known reward function of a task, or None if the task is unknown (or, for an env, if a wrapper reshaped
+    its observations: :func:`observation_is_reshaped`)."""
+    key = _layout_key(env_or_id)
     return _REWARD_FNS.get(key) if key is not None else None
 
 
@@ -358,6 +380,7 @@ __all__ = [
     "get_termination_fn",
     "known_reward_tasks",
     "known_termination_tasks",
+    "observation_is_reshaped",
     "register_obs_preprocess",
     "register_reward_fn",
     "register_termination_fn",

@@ -23,14 +23,27 @@ from sb3_mbrl.common import tasks
 
 
 def vec_env_task_key(env: VecEnv | None) -> str | None:
-    """Registry key (Gymnasium id without version) of the first sub-env of a VecEnv, or None."""
+    """
+    Registry key (Gymnasium id without version) of the first sub-env of a VecEnv, or None: also None when a wrapper
+    (of the sub-env or of the VecEnv) changed the observations' shape, e.g. a history window or masked velocities,
+    since the task's known functions read the env's own layout.
+    """
     if env is None:
         return None
     try:
         spec = env.get_attr("spec", indices=[0])[0]
     except (AttributeError, IndexError):
         return None
-    return tasks.task_key(spec.id) if spec is not None else None
+    if spec is None:
+        return None
+    try:
+        inner = env.get_attr("unwrapped", indices=[0])[0].observation_space
+    except Exception:  # a sub-env that cannot be sent from its process: its layout is taken as the task's
+        inner = None
+    outer = env.observation_space
+    if inner is not None and (outer.shape != inner.shape or type(outer) is not type(inner)):
+        return None
+    return tasks.task_key(spec.id)
 
 
 class BufferActionAdapter:

@@ -117,9 +117,25 @@ class EnsembleDynamicsModel(nn.Module):
         (:func:`sb3_mbrl.common.tasks.cartpole_swingup_obs_preprocess`). The model still predicts
         ``next_obs - obs`` in the env's own coordinates; only the network inputs change. A module-level function
         (it is pickled with the algorithm).
+    :param history_length: ``k > 1`` makes this a **history (window) model** for partially observed tasks: the
+        observations are the windows of :class:`~sb3_mbrl.common.envs.HistoryObservation` (the last ``k`` frames,
+        oldest first, then with ``history_actions`` the ``k - 1`` actions between them). The networks see the whole
+        window and the action, but predict only the newest frame's change (and the reward); the next window is the
+        old one shifted by one frame, with the predicted frame and the action appended. The older frames are copied,
+        not predicted, so an imagined window stays a window the env could produce; a model of the frame-stacked
+        observation as one vector (``history_length=1`` on the same env) predicts every frame and lets the copies
+        drift apart. 1 (default): the observation is the state
+    :param history_actions: the windows hold the ``k - 1`` past actions (``HistoryObservation(include_actions=True)``,
+        its default); used only with ``history_length > 1``
+    :param actions_rescaled: Box actions reach the model rescaled to ``[-1, 1]``, as SB3's off-policy agents store
+        them (MBPO and the other off-policy agents set it); the history model maps an action back to the env's
+        units before it appends it to the window (clipped to the action space's bounds either way, as
+        :class:`~sb3_mbrl.common.envs.HistoryObservation` clips). Used only with ``history_length > 1`` and Box actions
     """
 
     elite_idx: th.Tensor  # a buffer registered in __init__ (nn.Module's __getattr__ returns ``Tensor | Module``)
+    _action_low: th.Tensor  # buffers of a history model with Box actions (the bounds it clips appended actions to)
+    _action_high: th.Tensor
 
     def __init__(
         self,
@@ -145,6 +161,9 @@ class EnsembleDynamicsModel(nn.Module):
         autocast_dtype: th.dtype | None = None,
         obs_preprocess: Callable[[th.Tensor], th.Tensor] | None = None,
         n_components: int = 1,
+        history_length: int = 1,
+        history_actions: bool = True,
+        actions_rescaled: bool = False,
     ) -> None:
         # the constructor's arguments, so that a saved agent can rebuild the model before loading its state dict
         # (DynamicsModelSaveMixin); taken first, before any other local exists
@@ -207,7 +226,8 @@ class EnsembleDynamicsModel(nn.Module):
                 )
             self.input_obs_dim = int(probe.shape[1])
         self.in_dim = self.input_obs_dim + self.act_dim
-        self.target_dim = self.obs_dim + int(learn_reward)
+        self._setup_history(history_length, history_actions, actions_rescaled, obs_preprocess)
+        self.target_dim = self.delta_dim + int(learn_reward)
         if self.n_components > 1:
             # K means, then K log-variances (each K x target_dim, component-major), then K mixture logits
             out_dim = 2 * self.n_components * self.target_dim + self.n_components
@@ -238,6 +258,74 @@ class EnsembleDynamicsModel(nn.Module):
         rest = [p for p in self.parameters() if all(p is not w for w in decayed)]
         groups.append({"params": rest, "weight_decay": 0.0})
         self.optimizer = make_adam(groups, learning_rate, self.device)
+
+    def _setup_history(
+        self, history_length: Any, history_actions: bool, actions_rescaled: bool, obs_preprocess: Any
+    ) -> None:
+        """The window layout of a history model (``history_length > 1``): frame size, slices and action bounds."""
+        if isinstance(history_length, bool) or not isinstance(history_length, (int, np.integer)) or history_length < 1:
+            raise ValueError(f"history_length must be an integer >= 1 (1: no history window), got {history_length!r}")
+        self.history_length = k = int(history_length)
+        self.history_actions = bool(history_actions) and k > 1
+        self.actions_rescaled = bool(actions_rescaled)
+        self.frame_dim = self.obs_dim
+        if k > 1:
+            actions = (k - 1) * self.act_dim if self.history_actions else 0
+            frame_dim, rest = divmod(self.obs_dim - actions, k)
+            if frame_dim < 1 or rest:
+                layout = f"{k} frames" + (f" and {k - 1} actions of size {self.act_dim}" if self.history_actions else "")
+                raise ValueError(
+                    f"history_length={k}: an observation of size {self.obs_dim} is not a window of {layout}. Wrap the "
+                    f"env in sb3_mbrl.common.envs.HistoryObservation(env, history_length={k}, include_actions="
+                    f"{self.history_actions}) (or pass the history_length and history_actions it was built with)"
+                )
+            if obs_preprocess is not None:
+                raise ValueError("obs_preprocess cannot be combined with history_length > 1: pass one or the other")
+            self.frame_dim = int(frame_dim)
+            self._clip_actions = False
+            if self.history_actions and not self.discrete_actions:
+                box = cast(spaces.Box, self.action_space)
+                low, high = box.low.reshape(-1).astype(np.float32), box.high.reshape(-1).astype(np.float32)
+                finite = bool(np.all(np.isfinite(low)) and np.all(np.isfinite(high)))
+                if self.actions_rescaled and not finite:
+                    raise ValueError("actions_rescaled=True needs a Box action space with finite bounds")
+                # the window holds the env's action clipped to its bounds (HistoryObservation): so does the model's
+                self._clip_actions = finite
+                self.register_buffer("_action_low", th.as_tensor(low), persistent=False)
+                self.register_buffer("_action_high", th.as_tensor(high), persistent=False)
+        # the size of the predicted state change: the newest frame of a window, else the whole observation
+        self.delta_dim = self.frame_dim if k > 1 else self.obs_dim
+
+    def delta_of(self, obs: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
+        """The state change the model predicts: ``next_obs - obs``, or for a history model that of the newest frame."""
+        if self.history_length == 1:
+            return next_obs - obs
+        newest = slice((self.history_length - 1) * self.frame_dim, self.history_length * self.frame_dim)
+        return next_obs[..., newest] - obs[..., newest]
+
+    def next_obs_of(self, obs: th.Tensor, action: th.Tensor, delta: th.Tensor) -> th.Tensor:
+        """
+        The next observation from a predicted state change (the inverse of :meth:`delta_of`): ``obs + delta``, or for
+        a history model the window shifted by one frame, with the new frame (newest + ``delta``) and, if the window
+        holds actions, ``action`` appended.
+
+        :param obs: raw observations ``(..., obs_dim)``
+        :param action: encoded actions ``(..., act_dim)`` (:meth:`encode_action`: one-hot for Discrete)
+        :param delta: ``(..., delta_dim)``
+        """
+        if self.history_length == 1:
+            return obs + delta
+        k, d = self.history_length, self.frame_dim
+        frames = obs[..., : k * d]
+        parts = [frames[..., d:], frames[..., (k - 1) * d :] + delta]
+        if self.history_actions:
+            if self._clip_actions:
+                low, high = self._action_low, self._action_high
+                if self.actions_rescaled:
+                    action = low + 0.5 * (action + 1.0) * (high - low)  # SB3's unscale_action
+                action = action.clamp(min=low, max=high)
+            parts += [obs[..., k * d + self.act_dim :], action]
+        return th.cat(parts, dim=-1)
 
     # ------------------------------------------------------------------ encoding
 
@@ -296,7 +384,7 @@ class EnsembleDynamicsModel(nn.Module):
         self, obs: th.Tensor | np.ndarray, next_obs: th.Tensor | np.ndarray, reward: th.Tensor | np.ndarray | None
     ) -> th.Tensor:
         obs, next_obs = self.encode_obs(obs), self.encode_obs(next_obs)
-        targets = [next_obs - obs]
+        targets = [self.delta_of(obs, next_obs)]
         if self.learn_reward:
             if reward is None:
                 raise ValueError("learn_reward=True needs rewards to fit the model")
@@ -421,9 +509,9 @@ class EnsembleDynamicsModel(nn.Module):
 
     def termination_bce(self, x_norm: th.Tensor, y_norm: th.Tensor, terminated: th.Tensor) -> th.Tensor:
         """Per-member binary cross-entropy of the termination classifier, fed the true next observation."""
-        obs_std = self.input_normalizer.std[: self.obs_dim]
-        obs_raw = x_norm[..., : self.obs_dim] * obs_std + self.input_normalizer.mean[: self.obs_dim]
-        next_obs = obs_raw + self.target_normalizer.denormalize(y_norm)[..., : self.obs_dim]
+        raw = self.input_normalizer.denormalize(x_norm)  # no obs_preprocess here (refused with learn_termination)
+        delta = self.target_normalizer.denormalize(y_norm)[..., : self.delta_dim]
+        next_obs = self.next_obs_of(raw[..., : self.obs_dim], raw[..., self.obs_dim :], delta)
         term_logit = self.termination_logits(x_norm, next_obs)
         pos_weight = None
         if self.termination_pos_weight != 1.0:
@@ -658,12 +746,12 @@ class EnsembleDynamicsModel(nn.Module):
                 f"The dynamics model predicted NaN/inf for {bad} of {pred.shape[0]} rows. Its last fit probably "
                 "diverged: check the training data for extreme values, lower the model learning rate, or refit."
             )
-        next_obs = obs_t + pred[:, : self.obs_dim]
+        next_obs = self.next_obs_of(obs_t, act_t, pred[:, : self.delta_dim])
         batch_shape = (obs_t.shape[0],)
         if self.reward_fn is not None:
             reward = check_fn_output(self.reward_fn(obs_t, act_t, next_obs), batch_shape, "reward_fn", "reward")
         else:
-            reward = pred[:, self.obs_dim]
+            reward = pred[:, self.delta_dim]
         if self.termination_fn is not None:
             terminated = check_fn_output(
                 self.termination_fn(obs_t, act_t, next_obs), batch_shape, "termination_fn", "termination"
@@ -750,9 +838,9 @@ class EnsembleDynamicsModel(nn.Module):
         ss_res = ((pred - y) ** 2).sum(dim=0)
         ss_tot = ((y - y.mean(dim=0)) ** 2).sum(dim=0).clamp_min(1e-12)
         r2 = 1.0 - ss_res / ss_tot
-        out = {"mse": mse, "r2_delta": r2[: self.obs_dim].mean().item()}
+        out = {"mse": mse, "r2_delta": r2[: self.delta_dim].mean().item()}
         if self.learn_reward:
-            out["r2_reward"] = r2[self.obs_dim].item()
+            out["r2_reward"] = r2[self.delta_dim].item()
         if self.probabilistic:
             y_norm = self.target_normalizer.normalize(y)
             means, logvars, log_w = self.mixture_params(x, self.elite_idx)

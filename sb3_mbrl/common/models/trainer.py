@@ -195,11 +195,13 @@ def _open_loop_loss(
     each dimension by its predicted precision at that step, held fixed (no gradient), as the one-step NLL weighs the
     mean's error; the MSE head weighs all by 1.
     """
-    obs_dim, in_obs = model.obs_dim, model.input_obs_dim
-    t_mean, t_std = model.target_normalizer.mean[:obs_dim], model.target_normalizer.std[:obs_dim]
+    obs_dim, in_obs, delta_dim = model.obs_dim, model.input_obs_dim, model.delta_dim
+    t_mean, t_std = model.target_normalizer.mean[:delta_dim], model.target_normalizer.std[:delta_dim]
     i_mean, i_std = model.input_normalizer.mean[:in_obs], model.input_normalizer.std[:in_obs]
+    a_mean, a_std = model.input_normalizer.mean[in_obs:], model.input_normalizer.std[in_obs:]
     batch = idx.shape[1]
     pred_obs = obs_train[idx]  # (n_members, b, obs_dim)
+    prev = idx  # the rows whose actions led to pred_obs's successor
     mean = mean0
     total = mean0.new_zeros(())
     for j in range(1, windows.shape[1]):
@@ -208,7 +210,10 @@ def _open_loop_loss(
         if not bool(valid.any()):
             break
         safe = rows.clamp_min(0)
-        pred_obs = pred_obs + mean[..., :obs_dim] * t_std + t_mean
+        # a history model appends the action to its window: the encoded (one-hot or Box) action of the last step
+        prev_action = x_train[prev, in_obs:] * a_std + a_mean
+        pred_obs = model.next_obs_of(pred_obs, prev_action, mean[..., :delta_dim] * t_std + t_mean)
+        prev = safe
         # rows whose window has ended go on from a real state (no gradient): their error is masked out, and a
         # prediction left to run freely could overflow into the masked values' gradients
         pred_obs = th.where(valid[..., None], pred_obs, obs_train[safe])
@@ -217,8 +222,8 @@ def _open_loop_loss(
             obs_in = model.obs_preprocess(pred_obs.reshape(-1, obs_dim)).reshape(*pred_obs.shape[:2], in_obs)
         x_j = th.cat([(obs_in - i_mean) / i_std, x_train[safe, in_obs:]], dim=-1)
         mean, logvar = model(x_j)
-        y_obs = (next_train[safe] - pred_obs - t_mean) / t_std
-        y_j = th.cat([y_obs, y_train[safe, obs_dim:]], dim=-1)
+        y_obs = (model.delta_of(pred_obs, next_train[safe]) - t_mean) / t_std
+        y_j = th.cat([y_obs, y_train[safe, delta_dim:]], dim=-1)
         sq = (mean - y_j) ** 2
         if logvar is not None:
             sq = sq * th.exp(-logvar).detach()

@@ -394,8 +394,8 @@ class _EliteMeanNetwork:
                 f"{pred.shape[0]} rows. Its last fit probably diverged: check the training data for extreme values, "
                 "lower the model learning rate, or refit."
             )
-        next_obs = obs + pred[:, : model.obs_dim]
-        return next_obs, (pred[:, model.obs_dim] if model.reward_fn is None else None)
+        next_obs = model.next_obs_of(obs, self.one_hot[index], pred[:, : model.delta_dim])
+        return next_obs, (pred[:, model.delta_dim] if model.reward_fn is None else None)
 
 
 class DynamicsModelSimulator:
