@@ -193,6 +193,11 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
                 f"model_train_freq must be a positive number of env steps, -1 (episode ends) or None (fit once), got "
                 f"{model_train_freq}"
             )
+        if not isinstance(policy, (str, type)):  # PETS(env): the env passed where SB3 takes the policy
+            raise TypeError(
+                f"PETS's first argument is the policy, got {type(policy).__name__}: pass the env second, "
+                "PETS('MPCPolicy', env)"
+            )
         check_replan_every(replan_every, horizon, planner, "PETS")
         model_kwargs = resolve_model_kwargs("PETS", model_kwargs, self.MODEL_DEFAULTS, MPC_RESERVED)
         model_fit_kwargs = resolve_model_fit_kwargs("PETS", model_fit_kwargs, self.MODEL_FIT_DEFAULTS)
