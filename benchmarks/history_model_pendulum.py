@@ -70,7 +70,8 @@ def run_one(arm: str, seed: int, steps: int, eval_every: int, history_length: in
 
     th.set_num_threads(1)
     warnings.filterwarnings("ignore", message=r".*before learning_starts")  # the first evaluations come before it
-    model_kwargs = dict(history_length=history_length) if arm == "window" else None
+    # MBPO detects the window (history_length=k); the stacked arm asks for the one-step model of the whole window
+    model_kwargs = dict(history_length=history_length if arm == "window" else 1)
     model = MBPO("MlpPolicy", make_env(arm, history_length), seed=seed, model_kwargs=model_kwargs)
     eval_env = make_env(arm, history_length)
     eval_env.reset(seed=10_000 + seed)

@@ -178,3 +178,26 @@ def test_known_task_functions_are_not_applied_to_reshaped_observations():
     assert not agent.learn_termination and "known termination function of CartPole" in agent.termination_source
     pendulum = masked_pendulum(2)
     assert tasks.get_reward_fn(pendulum) is None and tasks.get_reward_fn(gym.make("Pendulum-v1")) is not None
+
+
+def test_agents_detect_the_window_of_their_env():
+    """An env wrapped in HistoryObservation gets the history model unless the user sets history_length; a wrapper that
+    changes the observation after the window turns the detection off."""
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_mbrl.common.envs import history_layout
+
+    env = masked_pendulum(3)
+    assert history_layout(env) == (3, True) and history_layout(gym.make("Pendulum-v1")) is None
+    assert MBPO("MlpPolicy", env, model_kwargs=TINY, device="cpu").dynamics_model.history_length == 3
+    stacked = MBPO("MlpPolicy", env, model_kwargs=dict(history_length=1, **TINY), device="cpu")
+    assert stacked.dynamics_model.history_length == 1  # the one-step model of the whole window, on request
+    assert PETS("MPCPolicy", env, model_kwargs=TINY, device="cpu").policy.dynamics_model.history_length == 3
+    vec = make_vec_env(lambda: HistoryObservation(MaskVelocityObservation(gym.make("CartPole-v1")), 2), n_envs=2)
+    assert DynaDQN("MlpPolicy", vec, model_kwargs=TINY, device="cpu").dynamics_model.history_length == 2
+    no_actions = HistoryObservation(MaskVelocityObservation(gym.make("Pendulum-v1")), 2, include_actions=False)
+    model = MBPO("MlpPolicy", no_actions, model_kwargs=TINY, device="cpu").dynamics_model
+    assert (model.history_length, model.history_actions) == (2, False)
+    rewrapped = gym.wrappers.FlattenObservation(gym.wrappers.FrameStackObservation(masked_pendulum(2), 2))
+    assert history_layout(rewrapped) is None
+    assert MBPO("MlpPolicy", rewrapped, model_kwargs=TINY, device="cpu").dynamics_model.history_length == 1

@@ -31,7 +31,12 @@ from sb3_mbrl.common.goal import (
     is_goal_observation_space,
     make_goal_dynamics_model,
 )
-from sb3_mbrl.common.model_settings import OFF_POLICY_RESERVED, resolve_model_fit_kwargs, resolve_model_kwargs
+from sb3_mbrl.common.model_settings import (
+    OFF_POLICY_RESERVED,
+    resolve_model_fit_kwargs,
+    resolve_model_kwargs,
+    with_history_layout,
+)
 from sb3_mbrl.common.model_state import ModelBasedState
 from sb3_mbrl.common.models import EnsembleDynamicsModel
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
@@ -140,7 +145,10 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
                 raise ValueError(f"{name}: {arg} must be an integer >= 1, got {value!r}")
         if not 0.0 < real_ratio <= 1.0:
             raise ValueError(f"{name}: real_ratio must be in (0, 1], got {real_ratio}")
-        self.model_kwargs = resolve_model_kwargs(name, model_kwargs, model_defaults or {}, OFF_POLICY_RESERVED)
+        self.model_kwargs = with_history_layout(
+            resolve_model_kwargs(name, model_kwargs, model_defaults or {}, OFF_POLICY_RESERVED), model_kwargs,
+            self.env,  # type: ignore[attr-defined]
+        )
         self.model_fit_kwargs = resolve_model_fit_kwargs(name, model_fit_kwargs, model_fit_defaults or {})
         self.model_train_freq = model_train_freq
         self.rollouts_per_step = rollouts_per_step

@@ -142,3 +142,21 @@ OFF_POLICY_RESERVED: dict[str, str] = {
     "reward_fn": "use the algorithm's reward_fn argument",
     "actions_rescaled": "the algorithm sets it (SB3's off-policy agents store Box actions rescaled to [-1, 1])",
 }
+
+
+def with_history_layout(model_kwargs: dict[str, Any], user_kwargs: Mapping[str, Any] | None, env: Any) -> dict[str, Any]:
+    """
+    The model settings with the history window of the env, when its observations are a
+    :class:`~sb3_mbrl.common.envs.HistoryObservation` window and the user did not set ``history_length``: the model
+    then predicts the newest frame and shifts the window (``EnsembleDynamicsModel(history_length=k)``) instead of
+    predicting every frame. ``model_kwargs=dict(history_length=1)`` keeps the one-step model of the whole window.
+    """
+    from sb3_mbrl.common.envs.wrappers import history_layout  # the envs package imports the models: not at import time
+
+    if env is None or "history_length" in (user_kwargs or {}):
+        return model_kwargs
+    layout = history_layout(env)
+    if layout is None:
+        return model_kwargs
+    return {**model_kwargs, "history_length": layout[0], "history_actions": layout[1]}
+

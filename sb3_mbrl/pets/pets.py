@@ -15,7 +15,12 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
 from sb3_mbrl.common import tasks
 from sb3_mbrl.common.buffers import flatten_replay_buffer, replay_buffer_successors
-from sb3_mbrl.common.model_settings import MODEL_SIGNATURE_DEFAULTS, resolve_model_fit_kwargs, resolve_model_kwargs
+from sb3_mbrl.common.model_settings import (
+    MODEL_SIGNATURE_DEFAULTS,
+    resolve_model_fit_kwargs,
+    resolve_model_kwargs,
+    with_history_layout,
+)
 from sb3_mbrl.common.model_state import ModelBasedState, fit_or_keep_last
 from sb3_mbrl.common.models import EnsembleDynamicsModel
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
@@ -199,6 +204,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
                 "PETS('MPCPolicy', env)"
             )
         check_replan_every(replan_every, horizon, planner, "PETS")
+        user_model_kwargs = model_kwargs
         model_kwargs = resolve_model_kwargs("PETS", model_kwargs, self.MODEL_DEFAULTS, MPC_RESERVED)
         model_fit_kwargs = resolve_model_fit_kwargs("PETS", model_fit_kwargs, self.MODEL_FIT_DEFAULTS)
         preprocess = model_kwargs.get("obs_preprocess")
@@ -219,7 +225,7 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
             support_multi_env=True,
             seed=seed,
         )
-        self.model_kwargs = model_kwargs
+        self.model_kwargs = with_history_layout(model_kwargs, user_model_kwargs, self.env)
         self.model_fit_kwargs = model_fit_kwargs
         self.planner = planner
         self.planner_kwargs = dict(planner_kwargs or {})

@@ -10,6 +10,7 @@ from sb3_mbrl.common.envs.wrappers import (
     FlattenDictObservation,
     HistoryObservation,
     MaskVelocityObservation,
+    history_layout,
 )
 
 register_cartpole_envs()
@@ -30,6 +31,7 @@ __all__ = [
     "ModelEnv",
     "ModelVecEnv",
     "ShortcutMaze",
+    "history_layout",
     "make_start_state_sampler",
     "register_cartpole_envs",
     "register_combination_lock",

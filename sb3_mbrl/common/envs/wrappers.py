@@ -157,6 +157,28 @@ class HistoryObservation(gym.Wrapper):
         return np.asarray(obs, dtype=np.float32), reward, terminated, truncated, info
 
 
+def history_layout(env: Any) -> tuple[int, bool] | None:
+    """
+    ``(history_length, include_actions)`` of the :class:`HistoryObservation` window an env's observations are, or
+    None: no such wrapper, or another wrapper changed the observations after it (their size is not the window's).
+
+    :param env: a Gymnasium env or an SB3 ``VecEnv`` (its first sub-env is read)
+    """
+    try:
+        if hasattr(env, "get_attr") and hasattr(env, "num_envs"):  # a VecEnv
+            length, actions, window = (env.get_attr(name, indices=[0])[0]
+                                       for name in ("history_length", "include_actions", "action_slice"))
+        else:
+            length, actions, window = (env.get_wrapper_attr(name)
+                                       for name in ("history_length", "include_actions", "action_slice"))
+    except AttributeError:
+        return None
+    space = getattr(env, "observation_space", None)
+    if not isinstance(space, spaces.Box) or space.shape != (int(window.stop),) or int(length) < 2:
+        return None
+    return int(length), bool(actions)
+
+
 class FlattenDictObservation(FlattenObservation):
     """
     Concatenate chosen keys of a Dict observation into one flat Box, in the given order (other keys dropped).
