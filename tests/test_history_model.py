@@ -178,6 +178,14 @@ def test_known_task_functions_are_not_applied_to_reshaped_observations():
     assert not agent.learn_termination and "known termination function of CartPole" in agent.termination_source
     pendulum = masked_pendulum(2)
     assert tasks.get_reward_fn(pendulum) is None and tasks.get_reward_fn(gym.make("Pendulum-v1")) is not None
+    # a function that reads no entry still applies: Pendulum never terminates, whatever the wrapper
+    assert tasks.get_termination_fn(pendulum) is tasks.no_termination
+    mbpo = MBPO("MlpPolicy", pendulum, model_kwargs=TINY, device="cpu")
+    assert not mbpo.learn_termination and mbpo.termination_source == (
+        "the known termination function of Pendulum (reshaped observations)"
+    )
+    pets = PETS("MPCPolicy", pendulum, model_kwargs=TINY, device="cpu")
+    assert pets.reward_source == "the learned reward"
 
 
 def test_agents_detect_the_window_of_their_env():

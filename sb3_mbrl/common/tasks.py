@@ -66,11 +66,19 @@ def observation_is_reshaped(env: gym.Env) -> bool:
     return outer.shape != inner.shape or type(outer) is not type(inner)
 
 
-def _layout_key(env_or_id: gym.Env | str | None) -> str | None:
-    """:func:`task_key`, or None for an env whose observations a wrapper reshaped (no known function fits them)."""
+# appended to the task key of an env whose observations a wrapper reshaped: only the task's layout-independent
+# functions (``no_termination``) still apply to them
+RESHAPED = " (reshaped observations)"
+
+
+def _layout_key(env_or_id: gym.Env | str | None) -> tuple[str | None, bool]:
+    """``(task key, reshaped)``: the key without :data:`RESHAPED`, and whether the observations were reshaped."""
     if isinstance(env_or_id, gym.Env) and observation_is_reshaped(env_or_id):
-        return None
-    return task_key(env_or_id)
+        return task_key(env_or_id), True
+    key = task_key(env_or_id)
+    if key is not None and key.endswith(RESHAPED):
+        return key[: -len(RESHAPED)], True
+    return key, False
 
 
 def _registry_key(key: str, fn: object, what: str) -> str:
@@ -103,22 +111,24 @@ def get_obs_preprocess(env_or_id: gym.Env | str | None) -> ObsPreprocessFn | Non
 
     Registered for tasks whose observation holds an unwrapped angle that the model reads better as sine and cosine.
     """
-    key = _layout_key(env_or_id)
-    return _OBS_PREPROCESS_FNS.get(key) if key is not None else None
+    key, reshaped = _layout_key(env_or_id)
+    return _OBS_PREPROCESS_FNS.get(key) if key is not None and not reshaped else None
 
 
 def get_termination_fn(env_or_id: gym.Env | str | None) -> TerminationFn | None:
-    """The known termination function of a task, or None if the task is unknown (or, for an env, if a wrapper
-    reshaped its observations: :func:`observation_is_reshaped`)."""
-    key = _layout_key(env_or_id)
-    return _TERMINATION_FNS.get(key) if key is not None else None
+    """The known termination function of a task, or None if the task is unknown. For an env whose observations a
+    wrapper reshaped (:func:`observation_is_reshaped`; a key ending in :data:`RESHAPED`), only a function that reads
+    no entry of the observation (``no_termination``, attribute ``layout_independent``) is returned."""
+    key, reshaped = _layout_key(env_or_id)
+    fn = _TERMINATION_FNS.get(key) if key is not None else None
+    return fn if fn is not None and (not reshaped or getattr(fn, "layout_independent", False)) else None
 
 
 def get_reward_fn(env_or_id: gym.Env | str | None) -> RewardFn | None:
-    """The known reward function of a task, or None if the task is unknown (or, for an env, if a wrapper reshaped
-    its observations: :func:`observation_is_reshaped`)."""
-    key = _layout_key(env_or_id)
-    return _REWARD_FNS.get(key) if key is not None else None
+    """The known reward function of a task, or None if the task is unknown (or, for an env whose observations a
+    wrapper reshaped, :func:`observation_is_reshaped`, or a key ending in :data:`RESHAPED`)."""
+    key, reshaped = _layout_key(env_or_id)
+    return _REWARD_FNS.get(key) if key is not None and not reshaped else None
 
 
 def known_termination_tasks() -> list[str]:
@@ -223,6 +233,9 @@ def probe_task_fn(fn: Callable | None, observation_space: gym.Space, action_spac
 def no_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
     """Tasks that never terminate (HalfCheetah, Swimmer, Reacher, Pendulum, ...)."""
     return th.zeros(next_obs.shape[:-1], dtype=th.bool, device=next_obs.device)
+
+
+no_termination.layout_independent = True  # type: ignore[attr-defined]  # it reads no entry: any wrapper's layout
 
 
 def hopper_termination(obs: th.Tensor, action: th.Tensor, next_obs: th.Tensor) -> th.Tensor:
@@ -372,6 +385,7 @@ register_reward_fn("Reacher", reacher_reward)
 register_reward_fn("HalfCheetah", half_cheetah_reward)
 
 __all__ = [
+    "RESHAPED",
     "RewardFn",
     "TerminationFn",
     "check_fn_output",

@@ -24,9 +24,10 @@ from sb3_mbrl.common import tasks
 
 def vec_env_task_key(env: VecEnv | None) -> str | None:
     """
-    Registry key (Gymnasium id without version) of the first sub-env of a VecEnv, or None: also None when a wrapper
-    (of the sub-env or of the VecEnv) changed the observations' shape, e.g. a history window or masked velocities,
-    since the task's known functions read the env's own layout.
+    Registry key (Gymnasium id without version) of the first sub-env of a VecEnv, or None. When a wrapper (of the
+    sub-env or of the VecEnv) changed the observations' shape, e.g. a history window or masked velocities, the key
+    ends in :data:`sb3_mbrl.common.tasks.RESHAPED`: the task's known functions read the env's own layout, and only
+    the layout-independent ones (``no_termination``) are used.
     """
     if env is None:
         return None
@@ -41,9 +42,10 @@ def vec_env_task_key(env: VecEnv | None) -> str | None:
     except Exception:  # a sub-env that cannot be sent from its process: its layout is taken as the task's
         inner = None
     outer = env.observation_space
-    if inner is not None and (outer.shape != inner.shape or type(outer) is not type(inner)):
-        return None
-    return tasks.task_key(spec.id)
+    key = tasks.task_key(spec.id)
+    if key is not None and inner is not None and (outer.shape != inner.shape or type(outer) is not type(inner)):
+        return key + tasks.RESHAPED
+    return key
 
 
 class BufferActionAdapter:
