@@ -19,6 +19,7 @@ from sb3_mbrl.mcts import MCTSPolicy
 from sb3_mbrl.muzero import MuZero, MuZeroPolicy
 from sb3_mbrl.pets import PETS, MPCPolicy
 from sb3_mbrl.svg import SVG
+from sb3_mbrl.world_models import WorldModels, WorldModelsPolicy
 
 # Read version from file
 version_file = os.path.join(os.path.dirname(__file__), "version.txt")
@@ -37,6 +38,8 @@ __all__ = [
     "MuZeroPolicy",
     "Dreamer",
     "DreamerPolicy",
+    "WorldModels",
+    "WorldModelsPolicy",
     "DiagnosticsCallback",
     "DynamicsModelSaveMixin",
     "EnsembleDynamicsModel",

@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import (
 )
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_mbrl import MBPO, PETS, SVG, Dreamer, DynaDQN, DynaQ, MuZero
+from sb3_mbrl import MBPO, PETS, SVG, Dreamer, DynaDQN, DynaQ, MuZero, WorldModels
 
 
 @dataclass
@@ -91,6 +91,12 @@ CASES = [
                            n_bins=31),
         batch_size=4, sequence_length=8, imagination_horizon=3, learning_starts=100, train_freq=10,
     ), policy="DreamerPolicy"),
+    # one env: CMA-ES scores its candidates on whole real episodes, one after another
+    Case(WorldModels, "CartPole-v1", dict(
+        policy_kwargs=dict(z_dim=4, hidden_dim=8, n_mixtures=3, net_arch=[16]), learning_starts=100,
+        n_collect_episodes=1, batch_size=16, gradient_steps=5, rnn_batch_size=4, sequence_length=8, rnn_gradient_steps=5,
+        controller_env="real", n_generations=2, population_size=4, n_rollouts=1,
+    ), policy="WorldModelsPolicy", multi_env=False),
 ]
 
 

@@ -6,11 +6,13 @@ Each stored step is the DreamerV3 record ``(obs_t, a_{t-1}, r_t, is_first_t, is_
 action that led to it, the reward received with it, whether an episode starts at it and whether it ends the episode
 by termination (not by a time limit). An episode of ``T`` env steps takes ``T + 1`` records: its first observation
 (``is_first``, zero action and reward) and one record per step. The memory is allocated once, bounded by
-``buffer_size`` steps over all envs; the oldest steps are overwritten.
+``buffer_size`` steps over all envs; the oldest steps are overwritten. Observations are stored flat, as float32 or
+in a given dtype (``obs_dtype=np.uint8`` keeps image frames at one byte per pixel, as World Models stores them).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -32,9 +34,12 @@ class SequenceReplay:
     :param obs_dim: size of a (flat) observation
     :param action_dim: size of an action vector (one-hot for Discrete actions)
     :param n_envs: number of envs writing to it, each into its own ring
+    :param obs_dtype: dtype of the stored observations (``np.uint8`` for image frames)
     """
 
-    def __init__(self, buffer_size: int, obs_dim: int, action_dim: int, n_envs: int = 1) -> None:
+    def __init__(
+        self, buffer_size: int, obs_dim: int, action_dim: int, n_envs: int = 1, obs_dtype: type | np.dtype = np.float32
+    ) -> None:
         if int(buffer_size) != buffer_size or buffer_size < 2 or n_envs < 1:
             raise ValueError(f"SequenceReplay needs buffer_size >= 2 and n_envs >= 1, got {buffer_size}, {n_envs}")
         self.buffer_size = int(buffer_size)
@@ -42,7 +47,7 @@ class SequenceReplay:
         self.capacity = -(-self.buffer_size // self.n_envs)  # per env
         self.obs_dim, self.action_dim = int(obs_dim), int(action_dim)
         shape = (self.capacity, self.n_envs)
-        self.observations = np.zeros((*shape, self.obs_dim), dtype=np.float32)
+        self.observations = np.zeros((*shape, self.obs_dim), dtype=obs_dtype)
         self.actions = np.zeros((*shape, self.action_dim), dtype=np.float32)
         self.rewards = np.zeros(shape, dtype=np.float32)
         self.is_first = np.zeros(shape, dtype=bool)
@@ -68,7 +73,7 @@ class SequenceReplay:
     ) -> None:
         """Append one record to env ``env``'s ring (see the module docstring for its meaning)."""
         pos = int(self.pos[env])
-        self.observations[pos, env] = np.asarray(observation, dtype=np.float32).reshape(-1)
+        self.observations[pos, env] = np.asarray(observation, dtype=self.observations.dtype).reshape(-1)
         self.actions[pos, env] = np.asarray(action, dtype=np.float32).reshape(-1)
         self.rewards[pos, env] = reward
         self.is_first[pos, env] = is_first
@@ -109,3 +114,24 @@ class SequenceReplay:
             is_first=is_first,
             is_terminal=self.is_terminal[index, cols],
         )
+
+    def map_observations(self, fn: Callable[[np.ndarray], np.ndarray], chunk_size: int = 1024) -> SequenceReplay:
+        """
+        A replay of the same steps (actions, rewards, flags, ring positions; copies) whose observations are
+        ``fn(observations)``: e.g. the latents of World Models' VAE, so that its MDN-RNN samples sequences of latents.
+
+        :param fn: maps ``(n, obs_dim)`` stored observations to ``(n, new_dim)`` float32 rows
+        :param chunk_size: rows per call of ``fn``
+        :return: the new replay (float32 observations of size ``new_dim``)
+        """
+        # only the rows written so far (a ring that is not full holds rows [0, pos))
+        n_rows = self.capacity if self.full.any() else int(self.pos.max())
+        flat = self.observations[:n_rows].reshape(n_rows * self.n_envs, self.obs_dim)
+        mapped = [np.asarray(fn(flat[i : i + chunk_size]), dtype=np.float32) for i in range(0, len(flat), chunk_size)]
+        new_dim = int(mapped[0].shape[-1]) if mapped else int(np.asarray(fn(self.observations[:1, 0])).shape[-1])
+        out = SequenceReplay(self.buffer_size, new_dim, self.action_dim, self.n_envs)
+        if mapped:
+            out.observations[:n_rows] = np.concatenate(mapped).reshape(n_rows, self.n_envs, new_dim)
+        for name in ("actions", "rewards", "is_first", "is_terminal", "pos", "full"):
+            setattr(out, name, getattr(self, name).copy())
+        return out

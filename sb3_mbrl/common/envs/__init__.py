@@ -5,6 +5,7 @@ from sb3_mbrl.common.envs.combination_lock import CombinationLockEnv, register_c
 from sb3_mbrl.common.envs.goal_point import GoalPointReachEnv, register_goal_point_env
 from sb3_mbrl.common.envs.mazes import BlockingMaze, DynaMaze, GridMaze, ShortcutMaze, register_mazes
 from sb3_mbrl.common.envs.model_env import ModelEnv, ModelVecEnv, make_start_state_sampler, start_states_from_env
+from sb3_mbrl.common.envs.pixels import PixelObservation, make_pixel_env
 from sb3_mbrl.common.envs.wrappers import (
     ActionHistoryObservation,
     FlattenDictObservation,
@@ -28,10 +29,12 @@ __all__ = [
     "GridMaze",
     "HistoryObservation",
     "MaskVelocityObservation",
+    "PixelObservation",
     "ModelEnv",
     "ModelVecEnv",
     "ShortcutMaze",
     "history_layout",
+    "make_pixel_env",
     "make_start_state_sampler",
     "register_cartpole_envs",
     "register_combination_lock",

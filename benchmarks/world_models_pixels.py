@@ -1,0 +1,236 @@
+"""
+World Models from pixels: a controller trained only inside the dream against the same controller trained in the real
+env (issue target: the dream-trained controller reaches >= 70 % of the real-trained one's return).
+
+Per seed, on a rendered classic-control task (default CartPole-v1 as 64 x 64 RGB frames,
+:class:`sb3_mbrl.common.envs.PixelObservation`):
+
+1. ``--random-steps`` real steps with uniformly random actions; the convolutional VAE and the MDN-RNN are fitted on
+   them; then ``--generations`` CMA-ES generations of the linear controller on ``[z, h]`` **inside the dream**
+   (``controller_env="dream"``, temperature ``--temperature``). Saved.
+2. The saved agent is loaded, its controller reset to zero and its CMA-ES restarted: the **same** V and M (frozen),
+   the same CMA-ES settings and the same number of generations, with every candidate scored on **real** episodes
+   (``controller_env="real"``, at most ``--real-steps`` env steps).
+3. Both controllers, and uniformly random actions, are evaluated on ``--eval-episodes`` real episodes
+   (deterministic: the VAE's posterior mean), seeded ``seed + 100``.
+
+Results go to ``benchmarks/results/world_models_pixels.json`` and ``.png`` (the command, the machine, the settings,
+the per-generation fitness of both searches, the returns, the CPU seconds and the real steps each used); the JSON is
+rewritten after every seed.
+
+Run::
+
+    OMP_NUM_THREADS=1 python benchmarks/world_models_pixels.py                        # 3 seeds, the defaults
+    OMP_NUM_THREADS=1 python benchmarks/world_models_pixels.py --seeds 0 --random-steps 300 --vae-steps 5 \\
+        --rnn-steps 5 --generations 2 --population 4 --rollouts 1 --eval-episodes 2 --z-dim 8 --hidden-dim 16 \\
+        --cnn-channels 4 8 8 16 --out /tmp/world_models_smoke                         # smoke run, under a minute
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.evaluation import evaluate_policy
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+from sb3_mbrl import WorldModels  # noqa: E402
+from sb3_mbrl.common.envs.pixels import make_pixel_env  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+TARGET_RATIO = 0.7
+
+
+class StopAfterGenerations(BaseCallback):
+    """Stops the run once the agent's CMA-ES has completed ``n`` generations."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n = n
+
+    def _on_step(self) -> bool:
+        return len(self.model.fitness_history) < self.n
+
+
+def make_env(env_id: str, size: int, seed: int):
+    return make_vec_env(make_pixel_env, n_envs=1, seed=seed, env_kwargs=dict(env_id=env_id, size=size))
+
+
+def settings_of(args: argparse.Namespace) -> dict[str, Any]:
+    return dict(
+        learning_starts=args.random_steps,
+        batch_size=args.batch_size,
+        gradient_steps=args.vae_steps,
+        rnn_batch_size=args.rnn_batch_size,
+        sequence_length=args.sequence_length,
+        rnn_gradient_steps=args.rnn_steps,
+        n_generations=args.generations,
+        population_size=args.population,
+        n_rollouts=args.rollouts,
+        temperature=args.temperature,
+        dream_horizon=args.dream_horizon,
+        policy_kwargs=dict(z_dim=args.z_dim, hidden_dim=args.hidden_dim, cnn_channels=list(args.cnn_channels)),
+    )
+
+
+def evaluate(model: Any, env_id: str, size: int, seed: int, n_episodes: int) -> list[float]:
+    returns, _ = evaluate_policy(
+        model, make_env(env_id, size, seed + 100), n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True
+    )
+    return [float(r) for r in returns]
+
+
+class _Random:
+    def __init__(self, action_space: Any) -> None:
+        self.action_space = action_space
+
+    def predict(self, obs: Any, state: Any = None, episode_start: Any = None, deterministic: bool = False) -> Any:
+        return np.array([self.action_space.sample() for _ in range(len(obs))]), None
+
+
+def run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
+    th.manual_seed(seed)
+    settings = settings_of(args)
+    # 1. random data, V and M, the controller evolved in the dream
+    start = time.process_time()
+    dream = WorldModels("CnnPolicy", make_env(args.env_id, args.size, seed), seed=seed, controller_env="dream", **settings)
+    dream.learn(args.random_steps)
+    dream_cpu = time.process_time() - start
+    path = Path(tempfile.mkdtemp()) / "world_models_dream"
+    dream.save(path)
+    # 2. the same V and M, the controller evolved from scratch on real episodes
+    start = time.process_time()
+    real = WorldModels.load(path, env=make_env(args.env_id, args.size, seed + 1))
+    real.policy.controller.params.zero_()
+    real._es, real.fitness_history = None, []
+    real.controller_env, real.learning_starts, real.n_collect_episodes = "real", 0, 0
+    real.gradient_steps, real.rnn_gradient_steps = 0, 0  # V and M frozen: only the training ground of C differs
+    real.learn(args.real_steps, callback=StopAfterGenerations(args.generations))
+    real_cpu = time.process_time() - start
+    # 3. evaluation on real episodes
+    dream_returns = evaluate(dream, args.env_id, args.size, seed, args.eval_episodes)
+    real_returns = evaluate(real, args.env_id, args.size, seed, args.eval_episodes)
+    random_returns = evaluate(_Random(dream.action_space), args.env_id, args.size, seed, args.eval_episodes)
+    dream_mean, real_mean = float(np.mean(dream_returns)), float(np.mean(real_returns))
+    ratio = dream_mean / real_mean if real_mean > 0 else None
+    return dict(
+        env_id=args.env_id,
+        seed=seed,
+        settings={k: repr(v) for k, v in settings.items()},
+        dream=dict(
+            fitness=dream.fitness_history,
+            eval_returns=dream_returns,
+            eval_mean=dream_mean,
+            real_steps=int(dream.num_timesteps),
+            cpu_seconds=dream_cpu,
+        ),
+        real=dict(
+            fitness=real.fitness_history,
+            eval_returns=real_returns,
+            eval_mean=real_mean,
+            real_steps=int(real.num_timesteps),
+            cpu_seconds=real_cpu,
+            generations=len(real.fitness_history),
+        ),
+        random=dict(eval_returns=random_returns, eval_mean=float(np.mean(random_returns))),
+        dream_over_real=ratio,
+        target_ratio=TARGET_RATIO,
+        target_met=ratio is not None and ratio >= TARGET_RATIO,
+    )
+
+
+def machine() -> dict[str, Any]:
+    return dict(
+        platform=platform.platform(),
+        processor=platform.processor(),
+        cpu_count=os.cpu_count(),
+        python=platform.python_version(),
+        torch=th.__version__,
+        torch_threads=th.get_num_threads(),
+        load_average_at_start=os.getloadavg(),
+    )
+
+
+def plot(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = report["runs"]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4))
+    for r in runs:
+        for kind, style in (("dream", "-"), ("real", "--")):
+            fitness = [row["mean"] for row in r[kind]["fitness"]]
+            left.plot(range(len(fitness)), fitness, style, marker="o", label=f"{kind} fitness, seed {r['seed']}")
+    left.set(title="CMA-ES mean fitness per generation", xlabel="generation", ylabel="mean return (dream or real)")
+    left.legend(fontsize=7)
+    labels = ["random", "dream-trained", "real-trained"]
+    for i, r in enumerate(runs):
+        means = [r["random"]["eval_mean"], r["dream"]["eval_mean"], r["real"]["eval_mean"]]
+        right.bar(np.arange(3) + 0.8 * i / max(len(runs), 1), means, width=0.8 / max(len(runs), 1), label=f"seed {r['seed']}")
+    right.set_xticks(np.arange(3) + 0.4 - 0.4 / max(len(runs), 1), labels)
+    right.set(title=f"{runs[0]['env_id'] if runs else ''} from pixels: real-env return", ylabel="mean return")
+    right.legend(fontsize=7)
+    fig.suptitle(report["command"], fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env-id", default="CartPole-v1", help="a task that renders rgb_array frames")
+    parser.add_argument("--size", type=int, default=64, help="side of the square frames (the CNN VAE reads 64)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--random-steps", type=int, default=5000, help="random-policy real steps fitting V and M")
+    parser.add_argument("--real-steps", type=int, default=200_000, help="cap of the real-env search's env steps")
+    parser.add_argument("--vae-steps", type=int, default=2000)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--rnn-steps", type=int, default=2000)
+    parser.add_argument("--rnn-batch-size", type=int, default=16)
+    parser.add_argument("--sequence-length", type=int, default=32)
+    parser.add_argument("--generations", type=int, default=30)
+    parser.add_argument("--population", type=int, default=16)
+    parser.add_argument("--rollouts", type=int, default=4)
+    parser.add_argument("--temperature", type=float, default=1.0)
+    parser.add_argument("--dream-horizon", type=int, default=500)
+    parser.add_argument("--z-dim", type=int, default=32)
+    parser.add_argument("--hidden-dim", type=int, default=64)
+    parser.add_argument("--cnn-channels", nargs=4, type=int, default=[32, 64, 128, 256])
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--out", type=Path, default=RESULTS / "world_models_pixels")
+    args = parser.parse_args(argv)
+    th.set_num_threads(1)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    command = "OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "unset") + " python " + " ".join(sys.argv)
+    date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    report: dict[str, Any] = dict(command=command, date=date, machine=machine(), args=vars(args) | {"out": str(args.out)})
+    report["runs"] = []
+    for seed in args.seeds:
+        result = run(args, seed)
+        report["runs"].append(result)
+        print(
+            f"{args.env_id} seed {seed}: dream-trained {result['dream']['eval_mean']:.1f}, real-trained "
+            f"{result['real']['eval_mean']:.1f} ({result['real']['real_steps']} real steps), random "
+            f"{result['random']['eval_mean']:.1f}; dream / real {result['dream_over_real']}",
+            flush=True,
+        )
+        args.out.with_suffix(".json").write_text(json.dumps(report, indent=1))
+        plot(report, args.out.with_suffix(".png"))
+
+
+if __name__ == "__main__":
+    main()

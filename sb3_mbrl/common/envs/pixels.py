@@ -1,0 +1,74 @@
+"""
+Pixel observations for any env that renders ``rgb_array`` frames (classic control, Box2D, MuJoCo): the frame is the
+observation, resized to a small square (World Models' 64 x 64, https://arxiv.org/abs/1803.10122).
+
+Gymnasium's ``AddRenderObservation(render_only=True)`` makes the rendered frame the observation;
+``ResizeObservation`` would resize it but needs OpenCV, so :class:`PixelObservation` resizes with Pillow (area
+averaging, which keeps thin lines such as CartPole's pole visible) and adds an optional grayscale channel.
+Classic-control rendering needs pygame (``pip install "gymnasium[classic-control]"``); both come with
+``pip install "sb3-mbrl[pixels]"``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.wrappers import AddRenderObservation
+
+
+class PixelObservation(gym.ObservationWrapper):
+    """
+    The env's rendered frame as its observation: ``(size, size, 3)`` uint8 (``(size, size, 1)`` with
+    ``grayscale=True``). The env must be made with ``render_mode="rgb_array"``.
+
+    A single frame hides velocities (CartPole's pole angle is seen, not its rate): a recurrent agent (World Models'
+    MDN-RNN) or a frame stack (``gymnasium.wrappers.FrameStackObservation``) recovers them.
+
+    :param env: the env, made with ``render_mode="rgb_array"``
+    :param size: the side of the square observation (or ``(height, width)``)
+    :param grayscale: average the colour channels into one
+    """
+
+    def __init__(self, env: gym.Env, size: int | tuple[int, int] = 64, grayscale: bool = False) -> None:
+        if env.render_mode != "rgb_array":
+            raise ValueError(
+                f"PixelObservation observes the rendered frames, but the env's render_mode is {env.render_mode!r}: "
+                'make it with gymnasium.make(env_id, render_mode="rgb_array")'
+            )
+        try:
+            from PIL import Image
+        except ImportError as err:  # pragma: no cover - Pillow comes with matplotlib and the pixels extra
+            raise ImportError('PixelObservation resizes with Pillow: pip install "sb3-mbrl[pixels]" (or pillow)') from err
+        self._image = Image
+        super().__init__(AddRenderObservation(env, render_only=True))
+        height, width = (size, size) if isinstance(size, int) else size
+        if height < 1 or width < 1:
+            raise ValueError(f"PixelObservation needs a positive size, got {size!r}")
+        self.size, self.grayscale = (int(height), int(width)), bool(grayscale)
+        self.observation_space = spaces.Box(0, 255, (self.size[0], self.size[1], 1 if grayscale else 3), np.uint8)
+
+    def observation(self, observation: Any) -> np.ndarray:
+        frame = np.asarray(observation, dtype=np.uint8)
+        if frame.ndim == 2:
+            frame = frame[..., None].repeat(3, axis=-1)
+        image = self._image.fromarray(frame[..., :3]).resize((self.size[1], self.size[0]), self._image.Resampling.BOX)
+        out = np.asarray(image, dtype=np.uint8)
+        if self.grayscale:
+            out = out.mean(axis=-1, keepdims=True).round().astype(np.uint8)
+        return out
+
+
+def make_pixel_env(env_id: str, size: int | tuple[int, int] = 64, grayscale: bool = False, **kwargs: Any) -> gym.Env:
+    """
+    ``PixelObservation(gymnasium.make(env_id, render_mode="rgb_array", **kwargs), size, grayscale)``: e.g.
+    ``make_pixel_env("CartPole-v1")``, or ``make_vec_env(make_pixel_env, env_kwargs=dict(env_id="CartPole-v1"))``.
+
+    :param env_id: the Gymnasium id
+    :param size: the side of the square observation (or ``(height, width)``)
+    :param grayscale: one channel instead of three
+    :param kwargs: further arguments of ``gymnasium.make``
+    """
+    return PixelObservation(gym.make(env_id, render_mode="rgb_array", **kwargs), size=size, grayscale=grayscale)
