@@ -18,12 +18,17 @@ The agent (SAC) sees the same observation as its model in each arm. The report g
 (mean of the last two evaluations per seed) and its share of the way from the random policy's return to the ``full``
 arm's median final return (the issue's goal: >= 90 % for the history model, ahead of ``stacked``).
 
+``--algo pets`` runs PETS instead (``pets_returns.py``'s Pendulum settings, the reward learned in every arm, 10
+training episodes of 200 steps; PETS plans every action, so its training episodes are its score). PETS has no
+learned policy: the model alone must make sense of the window, which isolates what the history model changes.
+
 Usage::
 
     OMP_NUM_THREADS=1 python benchmarks/history_model_pendulum.py --seeds 0 1 2 --jobs 2
+    OMP_NUM_THREADS=1 python benchmarks/history_model_pendulum.py --algo pets --arms full window stacked --seeds 0
     python benchmarks/history_model_pendulum.py --report
 
-Each (arm, seed) is one process writing ``results/history_model/<arm>_seed<k>.json``; ``--report`` writes
+Each (arm, seed) is one process writing ``results/history_model/[pets_]<arm>_seed<k>.json``; ``--report`` writes
 ``results/history_model_pendulum.json`` and ``.png``.
 """
 
@@ -95,6 +100,39 @@ def run_one(arm: str, seed: int, steps: int, eval_every: int, history_length: in
         }, indent=1))
 
 
+def run_one_pets(arm: str, seed: int, episodes: int, history_length: int, out: Path) -> None:
+    """PETS with the settings of ``pets_returns.py``'s Pendulum task (sized for one core), the reward learned in every
+    arm (none is known for the masked observations; learned for ``full`` too, so that the arms differ only in what
+    the model sees). The score is each training episode's return: PETS plans every action, training included."""
+    import torch as th
+    from pets_returns import TASKS as PETS_TASKS
+
+    from sb3_mbrl import PETS
+
+    th.set_num_threads(1)
+    kwargs = dict(PETS_TASKS["pendulum"]["kwargs"])
+    model_kwargs = {**kwargs.pop("model_kwargs"), "history_length": history_length if arm == "window" else 1}
+    agent = PETS("MPCPolicy", make_env(arm, history_length), seed=seed, learn_reward=True, model_kwargs=model_kwargs,
+                 **kwargs)
+    returns: list[float] = []
+    start, cpu_start = time.perf_counter(), time.process_time()
+    for episode in range(episodes):
+        agent.learn(200, reset_num_timesteps=episode == 0)  # one 200-step episode (the first: random actions)
+        returns.append(float(agent.ep_info_buffer[-1]["r"]))
+        print(f"pets {arm} seed {seed} episode {episode + 1}: {returns[-1]:.1f} ({time.perf_counter() - start:.0f} s)",
+              flush=True)
+        cpu = time.process_time() - cpu_start
+        out.write_text(json.dumps({
+            "algo": "pets", "arm": arm, "seed": seed, "env": ENV_ID, "history_length": history_length,
+            "observation_space": str(agent.observation_space),
+            "model_history_length": int(agent.policy.dynamics_model.history_length),
+            "reward_source": agent.reward_source, "termination_source": agent.termination_source,
+            "settings": {k: str(v) for k, v in {**kwargs, "model_kwargs": model_kwargs}.items()},
+            "episode_returns": returns, "cpu_s": cpu, "cpu_s_per_env_step": cpu / agent.num_timesteps,
+            "machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        }, indent=1))
+
+
 def final_return(curve: list) -> float:
     return float(np.mean([c[1] for c in curve[-2:]]))
 
@@ -138,12 +176,34 @@ def report(command: str, history_length: int) -> None:
         "summary": summary,
         "curves": {arm: {str(r["seed"]): r["curve"] for r in arm_runs} for arm, arm_runs in runs.items()},
     }
+    pets_runs: dict[str, list[dict]] = {arm: [] for arm in ARMS}
+    for path in sorted(folder.glob("pets_*_seed*.json")):
+        run = json.loads(path.read_text())
+        pets_runs[run["arm"]].append(run)
+    pets_runs = {arm: sorted(r, key=lambda x: x["seed"]) for arm, r in pets_runs.items() if r}
+    if pets_runs:
+        pets_full = (float(np.median([np.mean(r["episode_returns"][-3:]) for r in pets_runs["full"]]))
+                     if "full" in pets_runs else None)
+        out["pets"] = {"settings": "pets_returns.py's Pendulum settings, learn_reward=True in every arm; the score: "
+                                   "the mean return of the last 3 training episodes (planned)",
+                       "full_median_final_return": pets_full, "summary": {}}
+        for arm, arm_runs in pets_runs.items():
+            finals = [float(np.mean(r["episode_returns"][-3:])) for r in arm_runs]
+            out["pets"]["summary"][arm] = {
+                "seeds": [r["seed"] for r in arm_runs], "episodes": [len(r["episode_returns"]) for r in arm_runs],
+                "final_return_per_seed": [round(f, 1) for f in finals],
+                "share_of_full_per_seed": ([round((f - random) / (pets_full - random), 3) for f in finals]
+                                           if pets_full is not None else None),
+                "episode_returns": {str(r["seed"]): [round(x, 1) for x in r["episode_returns"]] for r in arm_runs},
+                "cpu_s_per_env_step": [round(r["cpu_s_per_env_step"], 3) for r in arm_runs],
+            }
     (RESULTS / "history_model_pendulum.json").write_text(json.dumps(out, indent=1))
     colors = {"full": "k", "window": "tab:red", "stacked": "tab:blue", "masked": "tab:grey"}
     labels = {"full": "fully observed", "window": f"velocity masked, window of {history_length}, history model",
               "stacked": f"velocity masked, window of {history_length}, one-step model of the stacked frames",
               "masked": "velocity masked, no history"}
-    fig, ax = plt.subplots(figsize=(8, 4.8))
+    fig, axes = plt.subplots(1, 2 if pets_runs else 1, figsize=(14 if pets_runs else 8, 4.8), squeeze=False)
+    ax = axes[0, 0]
     for arm, arm_runs in runs.items():
         n = min(len(r["curve"]) for r in arm_runs)
         x = [c[0] for c in arm_runs[0]["curve"][:n]]
@@ -157,6 +217,19 @@ def report(command: str, history_length: int) -> None:
     ax.set_title("MBPO (class defaults), Pendulum-v1 with the velocity hidden")
     ax.legend(fontsize=7, loc="lower right")
     ax.grid(alpha=0.3)
+    if pets_runs:
+        ax = axes[0, 1]
+        for arm, arm_runs in pets_runs.items():
+            for i, r in enumerate(arm_runs):
+                x = 200 * np.arange(1, len(r["episode_returns"]) + 1)
+                ax.plot(x, r["episode_returns"], color=colors[arm], lw=1.2, alpha=0.8,
+                        label=f"{labels[arm]}" if i == 0 else None)
+        ax.axhline(-200, color="grey", ls="--", lw=0.8)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("training episode return (planned)")
+        ax.set_title("PETS (learned reward), one line per seed")
+        ax.legend(fontsize=7, loc="lower right")
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(RESULTS / "history_model_pendulum.png", dpi=110)
     print(json.dumps(summary, indent=1))
@@ -169,6 +242,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2500)
     parser.add_argument("--eval-every", type=int, default=500)
     parser.add_argument("--history-length", type=int, default=2)
+    parser.add_argument("--algo", default="mbpo", choices=("mbpo", "pets"))
+    parser.add_argument("--episodes", type=int, default=10, help="PETS: training episodes of 200 steps")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--one", nargs=2, metavar=("ARM", "SEED"), help=argparse.SUPPRESS)  # a worker process
@@ -179,17 +254,26 @@ def main() -> None:
         return
     folder = RESULTS / "history_model"
     folder.mkdir(parents=True, exist_ok=True)
+    prefix = "pets_" if args.algo == "pets" else ""
     if args.one:
         arm, seed = args.one[0], int(args.one[1])
-        run_one(arm, seed, args.steps, args.eval_every, args.history_length, folder / f"{arm}_seed{seed}.json")
+        path = folder / f"{prefix}{arm}_seed{seed}.json"
+        if args.algo == "pets":
+            run_one_pets(arm, seed, args.episodes, args.history_length, path)
+        else:
+            run_one(arm, seed, args.steps, args.eval_every, args.history_length, path)
         return
     commands = []
     for seed in args.seeds:
         for arm in args.arms:
-            path = folder / f"{arm}_seed{seed}.json"
-            if path.exists() and json.loads(path.read_text())["curve"][-1][0] >= args.steps:
-                continue  # done
-            commands.append([sys.executable, __file__, "--one", arm, str(seed), "--steps", str(args.steps),
+            path = folder / f"{prefix}{arm}_seed{seed}.json"
+            if path.exists():
+                done = json.loads(path.read_text())
+                if (len(done["episode_returns"]) >= args.episodes if args.algo == "pets"
+                        else done["curve"][-1][0] >= args.steps):
+                    continue
+            commands.append([sys.executable, __file__, "--one", arm, str(seed), "--algo", args.algo,
+                             "--steps", str(args.steps), "--episodes", str(args.episodes),
                              "--eval-every", str(args.eval_every), "--history-length", str(args.history_length)])
     run_jobs(commands, args.jobs)
 
