@@ -8,8 +8,9 @@ an eval env wrapped as the training env):
 - ``full``: Pendulum-v1 as it is, observation ``(cos theta, sin theta, theta_dot)``: the reference;
 - ``window``: ``HistoryObservation(MaskVelocityObservation(Pendulum-v1), history_length=H)``, the last ``H``
   observations ``(cos theta, sin theta)`` and the ``H - 1`` actions between them, and the history model
-  ``model_kwargs=dict(history_length=H)``: the networks see the window, predict only the newest frame, and the
-  imagined next window is the old one shifted, with the predicted frame and the action appended;
+  ``model_kwargs=dict(history_length=H)``: the networks see the window and its frame differences, predict only the
+  newest frame, and the imagined next window is the old one shifted, with the predicted frame and the action appended;
+- ``window_nodiff``: the history model without its frame differences (``history_differences=False``), an ablation;
 - ``stacked``: the same window, with MBPO's one-step model predicting the whole window as one observation
   (``history_length=1``), i.e. the frame-stacked baseline;
 - ``masked``: ``MaskVelocityObservation(Pendulum-v1)`` alone (no history): what partial observability costs.
@@ -48,7 +49,7 @@ from mbpo_defaults import random_return
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
-ARMS = ("window", "stacked", "full", "masked")
+ARMS = ("window", "window_nodiff", "stacked", "full", "masked")
 ENV_ID = "Pendulum-v1"
 
 
@@ -67,6 +68,15 @@ def make_env(arm: str, history_length: int):
     return HistoryObservation(env, history_length=history_length)
 
 
+def model_settings(arm: str, history_length: int) -> dict:
+    """The arm's history settings of the model (the stacked arm asks for the one-step model of the whole window)."""
+    if arm == "window":
+        return dict(history_length=history_length)
+    if arm == "window_nodiff":
+        return dict(history_length=history_length, history_differences=False)
+    return dict(history_length=1)
+
+
 def run_one(arm: str, seed: int, steps: int, eval_every: int, history_length: int, out: Path) -> None:
     import torch as th
     from stable_baselines3.common.evaluation import evaluate_policy
@@ -75,8 +85,7 @@ def run_one(arm: str, seed: int, steps: int, eval_every: int, history_length: in
 
     th.set_num_threads(1)
     warnings.filterwarnings("ignore", message=r".*before learning_starts")  # the first evaluations come before it
-    # MBPO detects the window (history_length=k); the stacked arm asks for the one-step model of the whole window
-    model_kwargs = dict(history_length=history_length if arm == "window" else 1)
+    model_kwargs = model_settings(arm, history_length)
     model = MBPO("MlpPolicy", make_env(arm, history_length), seed=seed, model_kwargs=model_kwargs)
     eval_env = make_env(arm, history_length)
     eval_env.reset(seed=10_000 + seed)
@@ -111,7 +120,7 @@ def run_one_pets(arm: str, seed: int, episodes: int, history_length: int, out: P
 
     th.set_num_threads(1)
     kwargs = dict(PETS_TASKS["pendulum"]["kwargs"])
-    model_kwargs = {**kwargs.pop("model_kwargs"), "history_length": history_length if arm == "window" else 1}
+    model_kwargs = {**kwargs.pop("model_kwargs"), **model_settings(arm, history_length)}
     agent = PETS("MPCPolicy", make_env(arm, history_length), seed=seed, learn_reward=True, model_kwargs=model_kwargs,
                  **kwargs)
     returns: list[float] = []
@@ -198,8 +207,9 @@ def report(command: str, history_length: int) -> None:
                 "cpu_s_per_env_step": [round(r["cpu_s_per_env_step"], 3) for r in arm_runs],
             }
     (RESULTS / "history_model_pendulum.json").write_text(json.dumps(out, indent=1))
-    colors = {"full": "k", "window": "tab:red", "stacked": "tab:blue", "masked": "tab:grey"}
+    colors = {"full": "k", "window": "tab:red", "window_nodiff": "tab:orange", "stacked": "tab:blue", "masked": "tab:grey"}
     labels = {"full": "fully observed", "window": f"velocity masked, window of {history_length}, history model",
+              "window_nodiff": f"velocity masked, window of {history_length}, history model without frame differences",
               "stacked": f"velocity masked, window of {history_length}, one-step model of the stacked frames",
               "masked": "velocity masked, no history"}
     fig, axes = plt.subplots(1, 2 if pets_runs else 1, figsize=(14 if pets_runs else 8, 4.8), squeeze=False)

@@ -41,6 +41,9 @@ def test_wrong_window_size_is_refused_with_the_fix():
     window = masked_pendulum(3)
     model = EnsembleDynamicsModel(window.observation_space, window.action_space, history_length=3, **TINY)
     assert (model.frame_dim, model.delta_dim, model.target_dim) == (2, 2, 3)  # the newest frame's change + reward
+    assert model.in_dim == 8 + 4 + 1  # the window (3 frames, 2 actions), its 2 frame differences, the action
+    obs = th.arange(8, dtype=th.float32)[None]
+    assert th.equal(model.obs_preprocess(obs)[0, 8:], th.full((4,), 2.0))  # frames 0-1, 2-3, 4-5: differences of 2
     no_actions = HistoryObservation(MaskVelocityObservation(gym.make("Pendulum-v1")), 3, include_actions=False)
     model = EnsembleDynamicsModel(no_actions.observation_space, no_actions.action_space, history_length=3,
                                   history_actions=False, **TINY)
@@ -74,16 +77,18 @@ def test_imagined_windows_are_windows(rescaled):
 
 def test_history_model_beats_the_frame_stacked_model_open_loop():
     """On velocity-masked Pendulum (window of 2 frames and the action), the history model's 10-step open-loop error
-    is below that of the same ensemble predicting the whole frame-stacked observation."""
+    is below that of the same ensemble predicting the whole frame-stacked observation, and its frame differences
+    cut it by more than half again."""
     th.manual_seed(0)
     env = masked_pendulum(2)
     data = collect(env, 3000)
     test = collect(env, 1000, seed=1)
     errors = {}
-    for k in (1, 2):
+    for name, kwargs in (("stacked", dict(history_length=1)), ("window", dict(history_length=2)),
+                         ("no differences", dict(history_length=2, history_differences=False))):
         th.manual_seed(0)
         model = EnsembleDynamicsModel(env.observation_space, env.action_space, n_members=3, n_elites=2,
-                                      hidden_sizes=(64, 64), history_length=k, device="cpu")
+                                      hidden_sizes=(64, 64), device="cpu", **kwargs)
         model.fit(data["obs"], data["act"], data["next_obs"], data["rew"], max_epochs=200, patience=20,
                   generator=th.Generator().manual_seed(0))
         starts = np.arange(0, 990, 11)
@@ -91,10 +96,11 @@ def test_history_model_beats_the_frame_stacked_model_open_loop():
         state = th.as_tensor(test["obs"][starts])
         for h in range(10):
             state = model.sample(state, th.as_tensor(test["act"][starts + h]), propagation="mean").next_obs
-        errors[k] = float(np.abs(state.numpy()[:, 2:4] - test["next_obs"][starts + 9, 2:4]).mean())
+        errors[name] = float(np.abs(state.numpy()[:, 2:4] - test["next_obs"][starts + 9, 2:4]).mean())
     # measured (mean |error| of (cos, sin) after 10 steps; torch seeds 0 / 1): 0.53 / 0.57 for the frame-stacked
-    # one-step model, 0.37 / 0.34 for the history model (ratios 0.70 / 0.59)
-    assert errors[2] < 0.85 * errors[1], errors
+    # one-step model, 0.37 / 0.34 for the history model without its frame differences, 0.11 / 0.11 with them
+    assert errors["no differences"] < 0.85 * errors["stacked"], errors
+    assert errors["window"] < 0.5 * errors["no differences"], errors
 
 
 def test_multi_step_fit_and_reparameterized_step_follow_the_window():

@@ -61,6 +61,25 @@ def make_adam(params: Any, learning_rate: float, device: th.device) -> th.optim.
     return th.optim.Adam(params, lr=learning_rate)
 
 
+class WindowDifferences:
+    """
+    The inputs of a history model: the window, then the differences of its consecutive frames
+    ``o_{i+1} - o_i``, which the input normaliser scales to unit variance like every other input (in the raw window a
+    velocity is the small difference of two large, nearly equal numbers, which a network learns to read slowly).
+
+    :param history_length: frames in the window
+    :param frame_dim: size of one frame
+    """
+
+    def __init__(self, history_length: int, frame_dim: int) -> None:
+        self.history_length = int(history_length)
+        self.frame_dim = int(frame_dim)
+
+    def __call__(self, obs: th.Tensor) -> th.Tensor:
+        frames = obs[..., : self.history_length * self.frame_dim]
+        return th.cat([obs, frames[..., self.frame_dim :] - frames[..., : -self.frame_dim]], dim=-1)
+
+
 class EnsembleDynamicsModel(nn.Module):
     """
     Ensemble of probabilistic (or deterministic) MLPs predicting ``(next_obs - obs, reward)`` and optionally a
@@ -125,6 +144,9 @@ class EnsembleDynamicsModel(nn.Module):
         not predicted, so an imagined window stays a window the env could produce; a model of the frame-stacked
         observation as one vector (``history_length=1`` on the same env) predicts every frame and lets the copies
         drift apart. 1 (default): the observation is the state
+    :param history_differences: a history model also feeds its networks the differences of consecutive frames
+        (:class:`WindowDifferences`, normalised like the other inputs), from which velocities are read at once; used
+        only with ``history_length > 1``
     :param history_actions: the windows hold the ``k - 1`` past actions (``HistoryObservation(include_actions=True)``,
         its default); used only with ``history_length > 1``
     :param actions_rescaled: Box actions reach the model rescaled to ``[-1, 1]``, as SB3's off-policy agents store
@@ -164,6 +186,7 @@ class EnsembleDynamicsModel(nn.Module):
         history_length: int = 1,
         history_actions: bool = True,
         actions_rescaled: bool = False,
+        history_differences: bool = True,
     ) -> None:
         # the constructor's arguments, so that a saved agent can rebuild the model before loading its state dict
         # (DynamicsModelSaveMixin); taken first, before any other local exists
@@ -226,7 +249,7 @@ class EnsembleDynamicsModel(nn.Module):
                 )
             self.input_obs_dim = int(probe.shape[1])
         self.in_dim = self.input_obs_dim + self.act_dim
-        self._setup_history(history_length, history_actions, actions_rescaled, obs_preprocess)
+        self._setup_history(history_length, history_actions, actions_rescaled, obs_preprocess, history_differences)
         self.target_dim = self.delta_dim + int(learn_reward)
         if self.n_components > 1:
             # K means, then K log-variances (each K x target_dim, component-major), then K mixture logits
@@ -260,7 +283,8 @@ class EnsembleDynamicsModel(nn.Module):
         self.optimizer = make_adam(groups, learning_rate, self.device)
 
     def _setup_history(
-        self, history_length: Any, history_actions: bool, actions_rescaled: bool, obs_preprocess: Any
+        self, history_length: Any, history_actions: bool, actions_rescaled: bool, obs_preprocess: Any,
+        history_differences: bool,
     ) -> None:
         """The window layout of a history model (``history_length > 1``): frame size, slices and action bounds."""
         if isinstance(history_length, bool) or not isinstance(history_length, (int, np.integer)) or history_length < 1:
@@ -269,6 +293,7 @@ class EnsembleDynamicsModel(nn.Module):
         self.history_actions = bool(history_actions) and k > 1
         self.actions_rescaled = bool(actions_rescaled)
         self.frame_dim = self.obs_dim
+        self.history_differences = False
         if k > 1:
             actions = (k - 1) * self.act_dim if self.history_actions else 0
             frame_dim, rest = divmod(self.obs_dim - actions, k)
@@ -282,6 +307,11 @@ class EnsembleDynamicsModel(nn.Module):
             if obs_preprocess is not None:
                 raise ValueError("obs_preprocess cannot be combined with history_length > 1: pass one or the other")
             self.frame_dim = int(frame_dim)
+            self.history_differences = bool(history_differences)
+            if self.history_differences:  # the networks' inputs: the window and its frame differences
+                self.obs_preprocess = WindowDifferences(k, self.frame_dim)
+                self.input_obs_dim = self.obs_dim + (k - 1) * self.frame_dim
+                self.in_dim = self.input_obs_dim + self.act_dim
             self._clip_actions = False
             if self.history_actions and not self.discrete_actions:
                 box = cast(spaces.Box, self.action_space)
@@ -509,9 +539,11 @@ class EnsembleDynamicsModel(nn.Module):
 
     def termination_bce(self, x_norm: th.Tensor, y_norm: th.Tensor, terminated: th.Tensor) -> th.Tensor:
         """Per-member binary cross-entropy of the termination classifier, fed the true next observation."""
-        raw = self.input_normalizer.denormalize(x_norm)  # no obs_preprocess here (refused with learn_termination)
+        # the inputs start with the raw observation (a user's obs_preprocess is refused with learn_termination; a
+        # history model's WindowDifferences appends to it), and end with the encoded action
+        raw = self.input_normalizer.denormalize(x_norm)
         delta = self.target_normalizer.denormalize(y_norm)[..., : self.delta_dim]
-        next_obs = self.next_obs_of(raw[..., : self.obs_dim], raw[..., self.obs_dim :], delta)
+        next_obs = self.next_obs_of(raw[..., : self.obs_dim], raw[..., self.input_obs_dim :], delta)
         term_logit = self.termination_logits(x_norm, next_obs)
         pos_weight = None
         if self.termination_pos_weight != 1.0:
