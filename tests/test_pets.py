@@ -137,6 +137,10 @@ def test_known_reward_and_learned_fallbacks():
     model = tiny()
     assert model.reward_source == "the known reward function of Pendulum"
     assert not model.dynamics_model.learn_reward and not model.dynamics_model.learn_termination
+    # learn_reward=True plans with the learned reward where the task's function is known (as learn_termination=True)
+    model = tiny(env="Pendulum-v1", learn_reward=True)
+    assert model.reward_source == "the learned reward"
+    assert model.policy.dynamics_model.reward_fn is None and model.policy.dynamics_model.learn_reward
     # an env without a known task: learned reward and termination heads
     model = tiny(env=PointMassEnv())
     assert model.reward_source == "the learned reward"

@@ -132,7 +132,8 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
         the task's known reward function, else the learned reward
     :param termination_fn: ``f(obs, action, next_obs) -> (batch,) bool`` for planned terminations; default: the
         task's known termination function, else a learned head (see ``learn_termination``)
-    :param learn_reward: learn the reward with the model (None: iff no reward function is available)
+    :param learn_reward: learn the reward with the model and plan with it (None: iff no reward function is available;
+        True: also where the task's function is known, unless a ``reward_fn`` is given, as ``learn_termination``)
     :param learn_termination: learn a termination classifier and use it (None: iff no termination function is
         available; True: also where the task's function is known, unless a ``termination_fn`` is given)
     :param planning_dtype: None (float32) or ``"bfloat16"`` (``"float16"``): run the model's matmuls under
@@ -263,7 +264,12 @@ class PETS(ClearLoadErrorsMixin, BaseAlgorithm):
                 self.seed if self.seed is not None else int(cast(int, np.random.SeedSequence().entropy) % 2**62)
             )
 
-        reward_fn = self.reward_fn if self.reward_fn is not None else tasks.get_reward_fn(self._task_key)
+        if self.reward_fn is not None:
+            reward_fn = self.reward_fn
+        elif self.learn_reward:  # True: the learned reward, also where the task's function is known
+            reward_fn = None
+        else:
+            reward_fn = tasks.get_reward_fn(self._task_key)
         learn_reward = self.learn_reward if self.learn_reward is not None else reward_fn is None
         if reward_fn is None and not learn_reward:
             raise ValueError(
