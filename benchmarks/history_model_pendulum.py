@@ -155,6 +155,8 @@ def report(command: str, history_length: int) -> None:
     folder = RESULTS / "history_model"
     runs: dict[str, list[dict]] = {arm: [] for arm in ARMS}
     for path in sorted(folder.glob("*_seed*.json")):
+        if path.name.startswith("pets_"):
+            continue
         run = json.loads(path.read_text())
         runs[run["arm"]].append(run)
     runs = {arm: sorted(r, key=lambda x: x["seed"]) for arm, r in runs.items() if r}
