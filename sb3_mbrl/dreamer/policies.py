@@ -16,11 +16,12 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 from torch.distributions import Categorical, Normal
 
 from sb3_mbrl.common.latent import RSSM, RSSMState, TwoHot, mlp, symlog, zero_last_layer
+from sb3_mbrl.common.recurrent import RecurrentPredictMixin
 
 #: the recurrent state carried by :meth:`DreamerPolicy.predict`: ``(deter, stoch, previous action)``, one row per env
 DreamerState = tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -29,7 +30,7 @@ DreamerState = tuple[np.ndarray, np.ndarray, np.ndarray]
 MIN_STD, MAX_STD = 0.1, 1.0
 
 
-class DreamerPolicy(BasePolicy):
+class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
     """
     Dreamer's world model, actor and critic (DreamerV3, https://arxiv.org/abs/2301.04104), small MLPs with LayerNorm
     and SiLU.
@@ -65,6 +66,8 @@ class DreamerPolicy(BasePolicy):
 
     return_low: th.Tensor
     return_high: th.Tensor
+
+    state_description = "Dreamer's state is the (deter, stoch, previous action) tuple"
 
     def __init__(
         self,
@@ -210,51 +213,8 @@ class DreamerPolicy(BasePolicy):
 
     # ------------------------------------------------------------------ SB3 surface
 
-    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        """Act from a fresh episode start (no memory); :meth:`predict` carries the latent state."""
-        assert isinstance(observation, th.Tensor)
-        n_envs = len(observation)
-        return self.step(observation, self.initial_state(n_envs), np.ones(n_envs, dtype=bool), deterministic)[0]
-
-    def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
-        return self._predict(obs, deterministic=deterministic)
-
-    def predict(  # type: ignore[override]
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """
-        The actions for a batch of observations (or one), carrying the latent state between calls.
-
-        :param observation: the observations (one, or one per env)
-        :param state: the state returned by the previous call (None: every env starts an episode)
-        :param episode_start: True where an episode starts (the env's ``dones`` of the previous step); None: no env
-            starts one (except with ``state=None``)
-        :param deterministic: the posterior's and the actor's modes instead of samples
-        :return: the actions and the next state
-        """
-        self.set_training_mode(False)
-        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
-        assert isinstance(obs_tensor, th.Tensor)
-        n_envs = len(obs_tensor)
-        if state is None:
-            state = self.initial_state(n_envs)
-            episode_start = np.ones(n_envs, dtype=bool)
-        if episode_start is None:
-            episode_start = np.zeros(n_envs, dtype=bool)
-        if len(state) != 3 or any(len(x) != n_envs for x in state):
-            raise ValueError(
-                f"Dreamer's state is the (deter, stoch, previous action) tuple that predict() returned, one row per "
-                f"env ({n_envs} here); got {len(state)} arrays of lengths {[len(x) for x in state]}"
-            )
-        with th.no_grad():
-            actions, new_state = self.step(
-                obs_tensor, (state[0], state[1], state[2]), np.asarray(episode_start).reshape(-1), deterministic
-            )
-        out = actions.cpu().numpy()
-        if not vectorized_env:
-            out = out.squeeze(axis=0)
-        return out, new_state
+    def recurrent_step(
+        self, obs: th.Tensor, state: tuple[np.ndarray, ...], episode_start: np.ndarray, deterministic: bool
+    ) -> tuple[th.Tensor, tuple[np.ndarray, ...]]:
+        """:meth:`step`'s env actions and next state (:class:`~sb3_mbrl.common.recurrent.RecurrentPredictMixin`)."""
+        return self.step(obs, (state[0], state[1], state[2]), episode_start, deterministic)

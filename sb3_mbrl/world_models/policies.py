@@ -15,8 +15,9 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import Schedule
 
+from sb3_mbrl.common.recurrent import RecurrentPredictMixin
 from sb3_mbrl.world_models.models import MDNRNN, VAE, Controller, to_model_action
 
 #: the recurrent state carried by :meth:`WorldModelsPolicy.predict`: the LSTM's ``(h, c)``, one row per env
@@ -29,7 +30,7 @@ def image_shape_of(space: spaces.Space) -> tuple[int, ...] | None:
     return tuple(space.shape) if len(space.shape) == 3 else None
 
 
-class WorldModelsPolicy(BasePolicy):
+class WorldModelsPolicy(RecurrentPredictMixin, BasePolicy):
     """
     World Models' V, M and C (https://arxiv.org/abs/1803.10122).
 
@@ -54,6 +55,8 @@ class WorldModelsPolicy(BasePolicy):
     :param cnn_channels: widths of the VAE's four convolutions (image observations; the paper's (32, 64, 128, 256))
     :param controller_net_arch: hidden layers of the controller (empty: linear, as the paper)
     """
+
+    state_description = "WorldModels' state is the LSTM's (h, c) tuple"
 
     def __init__(
         self,
@@ -156,51 +159,9 @@ class WorldModelsPolicy(BasePolicy):
 
     # ------------------------------------------------------------------ SB3 surface
 
-    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        """Act from a fresh episode start (no memory); :meth:`predict` carries the LSTM state."""
-        assert isinstance(observation, th.Tensor)
-        n_envs = len(observation)
-        return self.step(observation, self.initial_state(n_envs), np.ones(n_envs, dtype=bool), deterministic)[0]
-
-    def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
-        return self._predict(obs, deterministic=deterministic)
-
-    def predict(  # type: ignore[override]
-        self,
-        observation: np.ndarray | dict[str, np.ndarray],
-        state: tuple[np.ndarray, ...] | None = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = False,
-    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
-        """
-        The actions for a batch of observations (or one), carrying the LSTM state between calls.
-
-        :param observation: the observations (one, or one per env)
-        :param state: the state returned by the previous call (None: every env starts an episode)
-        :param episode_start: True where an episode starts (the env's ``dones`` of the previous step); None: no env
-            starts one (except with ``state=None``)
-        :param deterministic: encode by the VAE's posterior mean instead of a sample
-        :return: the actions and the next state ``(h, c)``
-        """
-        self.set_training_mode(False)
-        obs_tensor, vectorized_env = self.obs_to_tensor(observation)
-        assert isinstance(obs_tensor, th.Tensor)
-        n_envs = len(obs_tensor)
-        if state is None:
-            state = self.initial_state(n_envs)
-            episode_start = np.ones(n_envs, dtype=bool)
-        if episode_start is None:
-            episode_start = np.zeros(n_envs, dtype=bool)
-        if len(state) != 2 or any(len(x) != n_envs for x in state):
-            raise ValueError(
-                f"WorldModels' state is the LSTM's (h, c) tuple that predict() returned, one row per env ({n_envs} "
-                f"here); got {len(state)} arrays of lengths {[len(x) for x in state]}"
-            )
-        with th.no_grad():
-            actions, _, new_state = self.step(
-                obs_tensor, (state[0], state[1]), np.asarray(episode_start).reshape(-1), deterministic
-            )
-        out = actions.cpu().numpy()
-        if not vectorized_env:
-            out = out.squeeze(axis=0)
-        return out, new_state
+    def recurrent_step(
+        self, obs: th.Tensor, state: tuple[np.ndarray, ...], episode_start: np.ndarray, deterministic: bool
+    ) -> tuple[th.Tensor, tuple[np.ndarray, ...]]:
+        """:meth:`step`'s env actions and next state (:class:`~sb3_mbrl.common.recurrent.RecurrentPredictMixin`)."""
+        actions, _, new_state = self.step(obs, (state[0], state[1]), episode_start, deterministic)
+        return actions, new_state
