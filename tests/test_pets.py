@@ -341,7 +341,7 @@ def test_unsupported_action_spaces():
 
 
 def test_bad_settings():
-    with pytest.raises(TypeError, match=r"first argument is the policy, got TimeLimit: .*PETS\('MPCPolicy', env\)"):
+    with pytest.raises(TypeError, match=r"first argument is the policy, got \w+: pass the env second, PETS\(.MPCPolicy"):
         PETS(gym.make("Pendulum-v1"))
     with pytest.raises(ValueError, match="planner must be one of"):
         tiny(planner="lbfgs")
