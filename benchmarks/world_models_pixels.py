@@ -32,7 +32,6 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -48,6 +47,9 @@ from stable_baselines3.common.evaluation import evaluate_policy
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 from sb3_mbrl import WorldModels  # noqa: E402
 from sb3_mbrl.common.envs.pixels import make_pixel_env  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from dreamer_states import machine  # noqa: E402  # the same machine record as the other latent-model benchmark
 
 RESULTS = Path(__file__).resolve().parent / "results"
 TARGET_RATIO = 0.7
@@ -148,18 +150,6 @@ def run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         dream_over_real=ratio,
         target_ratio=TARGET_RATIO,
         target_met=ratio is not None and ratio >= TARGET_RATIO,
-    )
-
-
-def machine() -> dict[str, Any]:
-    return dict(
-        platform=platform.platform(),
-        processor=platform.processor(),
-        cpu_count=os.cpu_count(),
-        python=platform.python_version(),
-        torch=th.__version__,
-        torch_threads=th.get_num_threads(),
-        load_average_at_start=os.getloadavg(),
     )
 
 
