@@ -59,8 +59,12 @@ def observation_is_reshaped(env: gym.Env) -> bool:
     Dict): the task's known functions, written for the env's own layout, do not apply to them.
     """
     unwrapped = getattr(env, "unwrapped", env)
-    outer = getattr(env, "observation_space", None)
-    inner = getattr(unwrapped, "observation_space", None)
+    return spaces_reshaped(getattr(env, "observation_space", None), getattr(unwrapped, "observation_space", None))
+
+
+def spaces_reshaped(outer: gym.Space | None, inner: gym.Space | None) -> bool:
+    """Whether the observation space ``outer`` (of a wrapped env) is not shaped as ``inner`` (of the env itself);
+    False when either is unknown."""
     if outer is None or inner is None:
         return False
     return outer.shape != inner.shape or type(outer) is not type(inner)
@@ -395,6 +399,7 @@ __all__ = [
     "known_reward_tasks",
     "known_termination_tasks",
     "observation_is_reshaped",
+    "spaces_reshaped",
     "register_obs_preprocess",
     "register_reward_fn",
     "register_termination_fn",

@@ -41,9 +41,8 @@ def vec_env_task_key(env: VecEnv | None) -> str | None:
         inner = env.get_attr("unwrapped", indices=[0])[0].observation_space
     except Exception:  # a sub-env that cannot be sent from its process: its layout is taken as the task's
         inner = None
-    outer = env.observation_space
     key = tasks.task_key(spec.id)
-    if key is not None and inner is not None and (outer.shape != inner.shape or type(outer) is not type(inner)):
+    if key is not None and tasks.spaces_reshaped(env.observation_space, inner):
         return key + tasks.RESHAPED
     return key
 
