@@ -8,7 +8,10 @@ Variants (``--variants``):
 - ``uct_edge_value``: the same search, plus a value heuristic at the end of each rollout that survived:
   :func:`edge_value`, the value of balancing forever ``1 / (1 - gamma)`` scaled down by how close the cart will be
   to the edge of the track half a second ahead. Random rollouts see the pole fall but not the slow drift of the cart,
-  which ends plain UCT's episodes at ``|x| = 2.4``.
+  which ends plain UCT's episodes at ``|x| = 2.4``;
+- ``uct_reuse`` and ``uct_edge_value_reuse``: the same two searches with ``reuse_tree=True``: each search starts
+  from the subtree of the action taken, kept from the previous search (the simulator is deterministic, so the kept
+  child is exactly the new state), and adds its 50 simulations to it.
 
 Per seed: one :class:`sb3_mbrl.MCTSPolicy` (search seed = seed) bound to one env reset with that seed, then
 ``evaluate_policy`` over ``--episodes`` deterministic episodes (most visited action). Reported: the episodes' returns,
@@ -60,6 +63,8 @@ BASE = dict(n_simulations=50, selection="ucb1", gamma=GAMMA, rollout_depth=20)
 VARIANTS: dict[str, dict[str, Any]] = {
     "uct": dict(BASE),
     "uct_edge_value": dict(BASE, value_fn=edge_value),
+    "uct_reuse": dict(BASE, reuse_tree=True),
+    "uct_edge_value_reuse": dict(BASE, value_fn=edge_value, reuse_tree=True),
 }
 
 

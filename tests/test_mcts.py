@@ -285,6 +285,48 @@ def test_env_simulator_refuses_another_envs_observation():
 SMALL_MAZE = ("S.#G", "....")
 
 
+def test_reuse_tree_keeps_the_chosen_subtree():
+    # TWO_STEP: the search picks left; the next search from "L" starts with the visits the first one gave "L"
+    model = TableModel(TWO_STEP)
+    mcts = MCTS(model, DISCRETE2, n_simulations=12, rollout_depth=0, gamma=0.9, reuse_tree=True, seed=0)
+    first = mcts.search("s")
+    assert first.action == 0 and first.stats["reused_visits"] == 0.0
+    kept = first.root.children[0]
+    kept_visits, kept_children = kept.visit_count, dict(kept.children)
+    assert kept_visits > 0 and kept_children
+    second = mcts.search("L")
+    assert second.root is kept and second.stats["reused_visits"] == float(kept_visits)
+    assert second.root.visit_count == kept_visits + 12
+    assert all(second.root.children[a] is child for a, child in kept_children.items())  # the same nodes, not copies
+    assert second.stats["max_depth"] == 1.0  # depths count from the new root
+    # without reuse the same search starts from scratch
+    fresh = MCTS(TableModel(TWO_STEP), DISCRETE2, n_simulations=12, rollout_depth=0, gamma=0.9, seed=0).search("L")
+    assert fresh.root.visit_count == 12 and fresh.stats["reused_visits"] == 0.0
+
+
+def test_reuse_tree_starts_again_on_another_observation_or_after_reset():
+    mcts = MCTS(TableModel(TWO_STEP), DISCRETE2, n_simulations=12, rollout_depth=0, gamma=0.9, reuse_tree=True, seed=0)
+    mcts.search("s")
+    other = mcts.search("R")  # not the kept child's observation (a stochastic env, a new episode)
+    assert other.stats["reused_visits"] == 0.0 and other.root.visit_count == 12
+    mcts.search("s")
+    mcts.reset(seed=0)
+    assert mcts.search("L").stats["reused_visits"] == 0.0
+
+
+def test_reuse_tree_expands_kept_nodes_that_were_at_the_depth_limit():
+    chain = {
+        "s": {0: ("a", 0.0, False), 1: ("a", 0.0, False)},
+        "a": {0: ("b", 0.0, False), 1: ("b", 0.0, False)},
+        "b": {0: ("c", 1.0, True), 1: ("c", 1.0, True)},
+    }
+    mcts = MCTS(TableModel(chain), DISCRETE2, n_simulations=6, rollout_depth=0, max_depth=1, reuse_tree=True, seed=0)
+    first = mcts.search("s")
+    assert not first.root.children[first.action].expanded  # at the limit: evaluated, not expanded
+    second = mcts.search("a")
+    assert second.root.expanded and second.stats["max_depth"] == 1.0 and second.stats["reused_visits"] > 0
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_mcts_solves_a_small_maze_in_the_optimal_number_of_steps(seed):
     maze = GridMaze(SMALL_MAZE)

@@ -65,7 +65,9 @@ class MCTSPolicy(BasePolicy):
         a batch), or None to bind it later with :meth:`set_env` or :meth:`set_model`
     :param mcts_kwargs: settings of :class:`~sb3_mbrl.common.planning.MCTS` under its own names (``n_simulations``,
         ``selection``, ``c_uct``, ``c_puct``, ``gamma``, ``rollout_depth``, ``n_rollouts``, ``max_depth``, ``value_fn``,
-        ``prior_fn``, ``normalize_values``, ``dirichlet_alpha``, ``exploration_fraction``, ``temperature``)
+        ``prior_fn``, ``normalize_values``, ``dirichlet_alpha``, ``exploration_fraction``, ``temperature``,
+        ``reuse_tree``: keep the subtree of the action taken for the next search, which a known deterministic
+        simulator makes exact; :meth:`reset_planner` drops it)
     :param seed: seed of the searches' random numbers (one generator per row of a batch)
     """
 

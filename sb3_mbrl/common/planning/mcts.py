@@ -187,6 +187,12 @@ class MCTS:
     only PUCT reads priors). The action taken is the most visited one at ``temperature=0`` (ties broken by the seeded
     generator), else drawn with probabilities ``N(root, a)^(1 / temperature)``.
 
+    With ``reuse_tree=True`` a search starts from the subtree of the action the previous search chose, with its
+    visits and values, when that child's observation (``model.observation``) equals the new observation exactly:
+    with a deterministic known simulator each search then adds ``n_simulations`` to what the last one learned about
+    the states ahead (AlphaZero and MuZero keep the subtree in the same way). Otherwise (a new episode, a stochastic
+    env, a learned model whose prediction differs from the real observation) the search starts a new tree.
+
     All randomness (rollouts, noise, ties, sampling) comes from one numpy generator seeded by ``seed``: the same seed
     and the same model give the same searches.
 
@@ -210,6 +216,8 @@ class MCTS:
         0.25); None for no noise
     :param exploration_fraction: weight of the Dirichlet noise in the root's priors (AlphaZero: 0.25)
     :param temperature: default temperature of the final choice (0: the most visited action)
+    :param reuse_tree: start each search from the previous search's subtree of the chosen action when its observation
+        equals the new one (a deterministic simulator); :meth:`reset` drops the kept subtree
     :param seed: seed (or a numpy generator) of all the search's random numbers
     """
 
@@ -231,6 +239,7 @@ class MCTS:
         dirichlet_alpha: float | None = None,
         exploration_fraction: float = 0.25,
         temperature: float = 0.0,
+        reuse_tree: bool = False,
         seed: int | np.random.Generator | None = None,
     ) -> None:
         discrete = check_discrete_action_space(action_space)
@@ -273,12 +282,27 @@ class MCTS:
         self.dirichlet_alpha = dirichlet_alpha
         self.exploration_fraction = float(exploration_fraction)
         self.temperature = float(temperature)
+        self.reuse_tree = bool(reuse_tree)
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
         self._model_steps = 0
+        self._root_depth = 0  # depth of the current root in its tree (> 0 for a reused subtree)
+        self._kept: Node | None = None  # the chosen child of the last search, for reuse_tree
 
     def reset(self, seed: int | np.random.Generator | None = None) -> None:
-        """Restart the random numbers from ``seed`` (a seed or a numpy generator)."""
+        """Restart the random numbers from ``seed`` (a seed or a numpy generator) and drop a kept subtree."""
         self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        self._kept = None
+
+    def _reusable_root(self, observation: Any) -> Node | None:
+        """The kept subtree, if ``reuse_tree`` and its observation is exactly ``observation``; else None."""
+        kept, self._kept = self._kept, None
+        if kept is None or kept.terminal:
+            return None
+        try:
+            same = np.array_equal(np.asarray(self.model.observation(kept.state)), np.asarray(observation))
+        except (TypeError, ValueError):
+            return None
+        return kept if same else None
 
     # ------------------------------------------------------------------ the search
 
@@ -293,11 +317,20 @@ class MCTS:
         """
         start = time.perf_counter()
         self._model_steps = 0
-        root = Node(self.model.root(observation))
-        self._expand(root)
+        min_max = MinMaxStats()
+        root = self._reusable_root(observation) if self.reuse_tree else None
+        reused_visits = 0
+        if root is None:
+            root = Node(self.model.root(observation))
+            self._expand(root)
+        else:
+            reused_visits = root.visit_count
+            if not root.expanded:  # it was at the depth limit of the earlier root
+                self._expand(root)
+            self._fill_min_max(root, min_max)
+        self._root_depth = root.depth
         if add_exploration_noise and self.dirichlet_alpha is not None:
             self.add_exploration_noise(root)
-        min_max = MinMaxStats()
         max_depth = 0
         for _ in range(self.n_simulations):
             # 1. Selection (ending with 2. Expansion of one untried action, if the path reaches one)
@@ -307,7 +340,7 @@ class MCTS:
             value = 0.0 if leaf.terminal else self._evaluate(leaf)
             # 4. Backpropagation
             self._backpropagate(path, value, min_max)
-            max_depth = max(max_depth, leaf.depth)
+            max_depth = max(max_depth, leaf.depth - self._root_depth)
 
         visit_counts = np.zeros(self.n_actions, dtype=np.int64)
         q_values = np.full(self.n_actions, np.nan)
@@ -323,8 +356,11 @@ class MCTS:
             "max_depth": float(max_depth),
             "n_simulations": float(self.n_simulations),
             "model_steps": float(self._model_steps),
+            "reused_visits": float(reused_visits),
             "time_ms": 1000.0 * (time.perf_counter() - start),
         }
+        if self.reuse_tree:
+            self._kept = root.children.get(index)
         return SearchResult(
             action=self.action_start + index,
             visit_counts=visit_counts,
@@ -335,10 +371,24 @@ class MCTS:
             root=root,
         )
 
+    def _fill_min_max(self, root: Node, min_max: MinMaxStats) -> None:
+        """Seed the range of Q values with those of a reused subtree (the edges below ``root``)."""
+        stack = [root]
+        while stack:
+            node = stack.pop()
+            for child in node.children.values():
+                if child.visit_count > 0:
+                    min_max.update(child.reward + self.gamma * child.value)
+                stack.append(child)
+
     def _select(self, root: Node, min_max: MinMaxStats) -> list[Node]:
         """The path of one simulation, from the root to the node to evaluate (new, terminal or at ``max_depth``)."""
         node, path = root, [root]
-        while node.expanded and not node.terminal:
+        while not node.terminal:
+            if not node.expanded:
+                if self.max_depth is not None and node.depth - self._root_depth >= self.max_depth:
+                    break
+                self._expand(node)  # a node of a reused subtree that was at the depth limit of the earlier root
             index = int(np.argmax(self.scores(node, min_max)))  # argmax: ties go to the lowest index
             child = node.children.get(index)
             if child is None:
@@ -354,7 +404,7 @@ class MCTS:
         state, reward, terminated = self._step(node.state, index)
         child = Node(state, reward, terminated, node.depth + 1)
         node.children[index] = child
-        if not terminated and (self.max_depth is None or child.depth < self.max_depth):
+        if not terminated and (self.max_depth is None or child.depth - self._root_depth < self.max_depth):
             self._expand(child)
         return child
 
