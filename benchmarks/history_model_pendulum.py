@@ -11,11 +11,15 @@ an eval env wrapped as the training env):
   ``model_kwargs=dict(history_length=H)``: the networks see the window and its frame differences, predict only the
   newest frame, and the imagined next window is the old one shifted, with the predicted frame and the action appended;
 - ``window_nodiff``: the history model without its frame differences (``history_differences=False``), an ablation;
+- ``window_flat``: the history model, but the agent (SAC) reads the raw window (``policy_kwargs=dict(
+  features_extractor_class=FlattenExtractor)``) instead of the window and its frame differences, which MBPO gives it
+  by default (:class:`~sb3_mbrl.common.torch_layers.HistoryFeaturesExtractor`): an ablation of the agent's inputs;
 - ``stacked``: the same window, with MBPO's one-step model predicting the whole window as one observation
   (``history_length=1``), i.e. the frame-stacked baseline;
 - ``masked``: ``MaskVelocityObservation(Pendulum-v1)`` alone (no history): what partial observability costs.
 
-The agent (SAC) sees the same observation as its model in each arm. The report gives, per arm, the final return
+The agent (SAC) sees the same observation as its model in each arm; on a window (every arm but ``full`` and
+``masked``) it gets the frame differences too, except in ``window_flat``. The report gives, per arm, the final return
 (mean of the last two evaluations per seed) and its share of the way from the random policy's return to the ``full``
 arm's median final return (the issue's goal: >= 90 % for the history model, ahead of ``stacked``).
 
@@ -49,7 +53,7 @@ from mbpo_defaults import random_return
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results"
-ARMS = ("window", "window_nodiff", "stacked", "full", "masked")
+ARMS = ("window", "window_nodiff", "window_flat", "stacked", "full", "masked")
 ENV_ID = "Pendulum-v1"
 
 
@@ -70,7 +74,7 @@ def make_env(arm: str, history_length: int):
 
 def model_settings(arm: str, history_length: int) -> dict:
     """The arm's history settings of the model (the stacked arm asks for the one-step model of the whole window)."""
-    if arm == "window":
+    if arm in ("window", "window_flat"):
         return dict(history_length=history_length)
     if arm == "window_nodiff":
         return dict(history_length=history_length, history_differences=False)
@@ -80,13 +84,16 @@ def model_settings(arm: str, history_length: int) -> dict:
 def run_one(arm: str, seed: int, steps: int, eval_every: int, history_length: int, out: Path) -> None:
     import torch as th
     from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.torch_layers import FlattenExtractor
 
     from sb3_mbrl import MBPO
 
     th.set_num_threads(1)
     warnings.filterwarnings("ignore", message=r".*before learning_starts")  # the first evaluations come before it
     model_kwargs = model_settings(arm, history_length)
-    model = MBPO("MlpPolicy", make_env(arm, history_length), seed=seed, model_kwargs=model_kwargs)
+    policy_kwargs = dict(features_extractor_class=FlattenExtractor) if arm == "window_flat" else None
+    model = MBPO("MlpPolicy", make_env(arm, history_length), seed=seed, model_kwargs=model_kwargs,
+                 policy_kwargs=policy_kwargs)
     eval_env = make_env(arm, history_length)
     eval_env.reset(seed=10_000 + seed)
     curve, cpu = [], []
@@ -104,6 +111,7 @@ def run_one(arm: str, seed: int, steps: int, eval_every: int, history_length: in
             "observation_space": str(model.observation_space),
             "model_history_length": int(model.dynamics_model.history_length),
             "termination_source": model.termination_source,
+            "agent_features": type(model.policy.actor.features_extractor).__name__,
             "curve": curve, "cpu_s": cpu, "cpu_s_per_env_step": cpu[-1] / model.num_timesteps,
             "machine": machine(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
         }, indent=1))
@@ -209,9 +217,11 @@ def report(command: str, history_length: int) -> None:
                 "cpu_s_per_env_step": [round(r["cpu_s_per_env_step"], 3) for r in arm_runs],
             }
     (RESULTS / "history_model_pendulum.json").write_text(json.dumps(out, indent=1))
-    colors = {"full": "k", "window": "tab:red", "window_nodiff": "tab:orange", "stacked": "tab:blue", "masked": "tab:grey"}
+    colors = {"full": "k", "window": "tab:red", "window_nodiff": "tab:orange", "window_flat": "tab:purple",
+              "stacked": "tab:blue", "masked": "tab:grey"}
     labels = {"full": "fully observed", "window": f"velocity masked, window of {history_length}, history model",
               "window_nodiff": f"velocity masked, window of {history_length}, history model without frame differences",
+              "window_flat": f"velocity masked, window of {history_length}, history model, agent on the raw window",
               "stacked": f"velocity masked, window of {history_length}, one-step model of the stacked frames",
               "masked": "velocity masked, no history"}
     fig, axes = plt.subplots(1, 2 if pets_runs else 1, figsize=(14 if pets_runs else 8, 4.8), squeeze=False)

@@ -215,3 +215,51 @@ def test_agents_detect_the_window_of_their_env():
     rewrapped = gym.wrappers.FlattenObservation(gym.wrappers.FrameStackObservation(masked_pendulum(2), 2))
     assert history_layout(rewrapped) is None
     assert MBPO("MlpPolicy", rewrapped, model_kwargs=TINY, device="cpu").dynamics_model.history_length == 1
+
+
+def test_agents_get_the_frame_differences_of_a_window():
+    """On a HistoryObservation window the agent's networks read the window and its frame differences
+    (HistoryFeaturesExtractor) unless the user chose an extractor; other envs keep SB3's FlattenExtractor."""
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    from sb3_mbrl.common.torch_layers import HistoryFeaturesExtractor, with_history_features
+
+    env = masked_pendulum(3)  # [o1, o2, o3, a1, a2], frames of 2
+    extractor = HistoryFeaturesExtractor(env.observation_space, history_length=3, frame_dim=2)
+    window = th.tensor([[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 0.5, -0.5]])
+    expected = th.tensor([[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 0.5, -0.5, 3.0, 6.0, 12.0, 24.0]])
+    assert extractor.features_dim == 12 and th.equal(extractor(window), expected)
+    with pytest.raises(ValueError, match="does not fit the observation of size 8"):
+        HistoryFeaturesExtractor(env.observation_space, history_length=3, frame_dim=3)
+
+    agent = MBPO("MlpPolicy", env, model_kwargs=TINY, policy_kwargs=dict(net_arch=[16]), device="cpu")
+    for net in (agent.policy.actor, agent.policy.critic):
+        assert isinstance(net.features_extractor, HistoryFeaturesExtractor) and net.features_extractor.frame_dim == 2
+    raw = MBPO("MlpPolicy", env, model_kwargs=TINY, policy_kwargs=dict(features_extractor_class=FlattenExtractor),
+               device="cpu")
+    assert isinstance(raw.policy.actor.features_extractor, FlattenExtractor)  # the user's choice wins
+    plain = MBPO("MlpPolicy", "Pendulum-v1", model_kwargs=TINY, device="cpu")
+    assert isinstance(plain.policy.actor.features_extractor, FlattenExtractor)
+    # Discrete actions (one-hot in the window) and a VecEnv: CartPole frames of 4 behind a window of 2
+    vec = make_vec_env(lambda: HistoryObservation(gym.make("CartPole-v1"), 2), n_envs=2)
+    dqn = DynaDQN("MlpPolicy", vec, model_kwargs=TINY, policy_kwargs=dict(net_arch=[16]), device="cpu")
+    assert dqn.policy.q_net.features_extractor.frame_dim == 4 and dqn.policy.q_net.features_dim == 2 * 4 + 2 + 4
+    assert with_history_features(None, gym.make("Pendulum-v1")) == {}
+
+
+def test_a_window_agent_saves_loads_and_keeps_learning(tmp_path):
+    from sb3_mbrl.common.torch_layers import HistoryFeaturesExtractor
+
+    env = masked_pendulum(2)
+    agent = MBPO("MlpPolicy", env, learning_starts=50, model_train_freq=50, rollouts_per_step=5, gradient_steps=1,
+                 model_kwargs=TINY, model_fit_kwargs=dict(max_epochs=1), policy_kwargs=dict(net_arch=[16]), seed=0,
+                 device="cpu")
+    agent.learn(80)
+    agent.save(tmp_path / "window_agent")
+    loaded = MBPO.load(tmp_path / "window_agent", env=env, device="cpu")
+    assert isinstance(loaded.policy.actor.features_extractor, HistoryFeaturesExtractor)
+    obs = agent.replay_buffer.observations[:4, 0]
+    assert np.array_equal(agent.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+    loaded.learn(20, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 100

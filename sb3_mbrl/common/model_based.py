@@ -41,6 +41,7 @@ from sb3_mbrl.common.model_state import ModelBasedState
 from sb3_mbrl.common.models import EnsembleDynamicsModel
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
 from sb3_mbrl.common.tasks import RewardFn, TerminationFn, probe_task_fn
+from sb3_mbrl.common.torch_layers import with_history_features
 from sb3_mbrl.common.utils import (
     BufferActionAdapter,
     check_finite_transition,
@@ -168,6 +169,8 @@ class ModelBasedMixin(ClearLoadErrorsMixin):
     def _setup_model(self) -> None:
         # fused Adam for the agent's networks where available: the same steps, less time per update
         self.policy_kwargs = with_fused_adam(self.policy_kwargs, self.device)  # type: ignore[has-type, attr-defined]
+        # a HistoryObservation window: the agent's networks also get its frame differences (the hidden velocities)
+        self.policy_kwargs = with_history_features(self.policy_kwargs, self.env)  # type: ignore[attr-defined]
         with warnings.catch_warnings():
             # SB3 warns that n_steps > 1 is ignored with a custom buffer class: ours gets n_steps in its kwargs
             warnings.filterwarnings("ignore", message=r"`n_steps=\d+` is ignored because a custom")
