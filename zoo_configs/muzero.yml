@@ -17,10 +17,9 @@ sb3_mbrl/CombinationLock-v0:
   learning_starts: 100
   policy_kwargs: "dict(net_arch=[32], latent_dim=16)"
 
-# NOT TUNED: the class defaults with batch_size 64, the settings of the one scratch run in docs/algorithms/muzero.md
-# (mean 102 after 3,000 steps, one seed), run for the 30,000 env steps of issue 17's CartPole target (mean >= 475),
-# which has not been measured.
+# The class defaults (25 simulations, 5 unroll steps, 10-step targets, batch 128): benchmarks/muzero_cartpole.py
+# (3 seeds, 10 deterministic episodes every 2,500 steps; docs/algorithms/muzero.md) for the 30,000 env steps of
+# issue 17's CartPole target (mean >= 475).
 CartPole-v1:
   n_timesteps: !!float 3e4
   policy: 'MuZeroPolicy'
-  batch_size: 64
