@@ -19,8 +19,9 @@ class HistoryFeaturesExtractor(BaseFeaturesExtractor):
 
     In a raw window a hidden velocity is the small difference of two large, nearly equal numbers, which the actor and
     critic learn to read slowly; the differences hand it to them directly. No parameters: like SB3's
-    ``FlattenExtractor`` it only rearranges the observation. MBPO, DynaDQN and the blocks give it to the agent when
-    they detect a history window (``sb3_mbrl.common.envs.history_layout``) and the user set no features extractor.
+    ``FlattenExtractor`` it only rearranges the observation. MBPO and DynaDQN give it to their agent when they detect
+    a history window (``sb3_mbrl.common.envs.history_layout``) and the user set no features extractor; for an agent
+    built by hand (TD3 or TQC with the blocks), pass ``policy_kwargs=with_history_features(None, env)``.
 
     :param observation_space: the window's flat Box space ``[o_{t-k+1}, ..., o_t, a_{t-k+1}, ..., a_{t-1}]``
     :param history_length: frames ``k`` in the window (>= 2)
