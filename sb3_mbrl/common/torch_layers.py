@@ -9,7 +9,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 
-from sb3_mbrl.common.models.dynamics import WindowDifferences
+from sb3_mbrl.common.models.dynamics import WindowDifferences, window_frame_dim
 
 
 class HistoryFeaturesExtractor(BaseFeaturesExtractor):
@@ -68,8 +68,9 @@ def with_history_features(policy_kwargs: dict[str, Any] | None, env: Any) -> dic
     history_length, with_actions = layout
     action_space = env.action_space
     act_dim = int(action_space.n) if isinstance(action_space, spaces.Discrete) else spaces.flatdim(action_space)
-    size = int(env.observation_space.shape[0])
-    frame_dim = (size - ((history_length - 1) * act_dim if with_actions else 0)) // history_length
+    frame_dim = window_frame_dim(int(env.observation_space.shape[0]), act_dim, history_length, with_actions)
+    if frame_dim is None:  # history_layout checked the size against the wrapper's layout: not reached
+        return kwargs
     kwargs.update(features_extractor_class=HistoryFeaturesExtractor,
                   features_extractor_kwargs=dict(history_length=history_length, frame_dim=frame_dim))
     return kwargs

@@ -61,6 +61,17 @@ def make_adam(params: Any, learning_rate: float, device: th.device) -> th.optim.
     return th.optim.Adam(params, lr=learning_rate)
 
 
+def window_frame_dim(obs_dim: int, act_dim: int, history_length: int, with_actions: bool) -> int | None:
+    """
+    Size of one frame of a :class:`~sb3_mbrl.common.envs.HistoryObservation` window of ``obs_dim`` numbers:
+    ``history_length`` frames, then (``with_actions``) ``history_length - 1`` actions of ``act_dim`` numbers each
+    (Discrete actions: one-hot, ``act_dim = n``); None if no whole frame size fits.
+    """
+    actions = (history_length - 1) * act_dim if with_actions else 0
+    frame_dim, rest = divmod(obs_dim - actions, history_length)
+    return int(frame_dim) if frame_dim >= 1 and not rest else None
+
+
 class WindowDifferences:
     """
     The inputs of a history model: the window, then the differences of its consecutive frames
@@ -295,9 +306,8 @@ class EnsembleDynamicsModel(nn.Module):
         self.frame_dim = self.obs_dim
         self.history_differences = False
         if k > 1:
-            actions = (k - 1) * self.act_dim if self.history_actions else 0
-            frame_dim, rest = divmod(self.obs_dim - actions, k)
-            if frame_dim < 1 or rest:
+            frame_dim = window_frame_dim(self.obs_dim, self.act_dim, k, self.history_actions)
+            if frame_dim is None:
                 layout = f"{k} frames" + (f" and {k - 1} actions of size {self.act_dim}" if self.history_actions else "")
                 raise ValueError(
                     f"history_length={k}: an observation of size {self.obs_dim} is not a window of {layout}. Wrap the "
@@ -306,7 +316,7 @@ class EnsembleDynamicsModel(nn.Module):
                 )
             if obs_preprocess is not None:
                 raise ValueError("obs_preprocess cannot be combined with history_length > 1: pass one or the other")
-            self.frame_dim = int(frame_dim)
+            self.frame_dim = frame_dim
             self.history_differences = bool(history_differences)
             if self.history_differences:  # the networks' inputs: the window and its frame differences
                 self.obs_preprocess = WindowDifferences(k, self.frame_dim)
