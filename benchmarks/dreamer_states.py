@@ -38,6 +38,7 @@ import numpy as np
 import torch as th
 from stable_baselines3 import DQN, SAC
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -92,7 +93,9 @@ class CpuClock(BaseCallback):
         return True
 
 
-def run(env_id: str, algo: str, seed: int, steps: int, eval_freq: int) -> dict[str, Any]:
+def run(
+    env_id: str, algo: str, seed: int, steps: int, eval_freq: int, log_dir: Path | None = None
+) -> dict[str, Any]:
     task = TASKS[env_id]
     th.manual_seed(seed)
     if algo == "dreamer":
@@ -101,6 +104,8 @@ def run(env_id: str, algo: str, seed: int, steps: int, eval_freq: int) -> dict[s
     else:
         _, cls, settings = task["baseline"]
         model = cls("MlpPolicy", env_id, seed=seed, **settings)
+    if log_dir is not None:  # the training losses as CSV (SB3's logger), for diagnosis
+        model.set_logger(configure(str(log_dir / f"{env_id}_{algo}_seed{seed}"), ["csv"]))
     start_cpu, start_wall = time.process_time(), time.time()
     clock = CpuClock(start_cpu)
     eval_env = Monitor(gym.make(env_id))
@@ -179,6 +184,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--append", action="store_true", help="add the runs to those of an earlier --out JSON (same env, algo, seed: replaced)"
     )
+    parser.add_argument(
+        "--log-dir", type=Path, default=None, help="write each run's training losses (SB3's CSV logger) under this folder"
+    )
     args = parser.parse_args(argv)
     th.set_num_threads(1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -194,7 +202,7 @@ def main(argv: list[str] | None = None) -> None:
         for algo in args.algos:
             name = "dreamer" if algo == "dreamer" else TASKS[env_id]["baseline"][0]
             for seed in args.seeds:
-                result = run(env_id, name, seed, args.steps or TASKS[env_id]["steps"], args.eval_freq)
+                result = run(env_id, name, seed, args.steps or TASKS[env_id]["steps"], args.eval_freq, args.log_dir)
                 result["command"] = command
                 result["machine"] = machine()
                 report["runs"] = [r for r in report["runs"] if (r["env_id"], r["algo"], r["seed"]) != (env_id, name, seed)] + [

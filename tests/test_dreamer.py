@@ -14,7 +14,7 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_mbrl import Dreamer
-from sb3_mbrl.common.latent import RSSM, TwoHot, symexp, symlog
+from sb3_mbrl.common.latent import RSSM, ConvDecoder, ConvEncoder, TwoHot, conv_halvings, symexp, symlog
 from sb3_mbrl.common.sequence_replay import SequenceReplay
 
 TINY_POLICY = dict(net_arch=[16], deter_dim=16, n_latents=4, n_classes=4, rssm_hidden_dim=16, embed_dim=8, n_bins=31)
@@ -41,6 +41,28 @@ class SignMatch(gym.Env):
         self.t += 1
         self.sign = float(self.np_random.choice([-1.0, 1.0]))
         return np.array([self.sign], np.float32), reward, False, self.t >= 10, {}
+
+
+class PixelSignMatch(SignMatch):
+    """SignMatch seen as a 16 x 16 grayscale frame: the left half lit for +1, the right half for -1 (channels last)."""
+
+    observation_space = spaces.Box(0, 255, (16, 16, 1), np.uint8)
+
+    def _frame(self, obs: np.ndarray) -> np.ndarray:
+        frame = np.zeros((16, 16, 1), np.uint8)
+        if obs[0] > 0:
+            frame[:, :8] = 255
+        else:
+            frame[:, 8:] = 255
+        return frame
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        return self._frame(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        return self._frame(obs), reward, terminated, truncated, info
 
 
 class Cycle(gym.Env):
@@ -271,7 +293,12 @@ def test_one_seed_gives_one_run():
 
 
 class _ImageEnv(gym.Env):
-    observation_space = spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    observation_space = spaces.Box(0, 255, (84, 84, 3), np.uint8)
+    action_space = spaces.Discrete(2)
+
+
+class _FloatVolumeEnv(gym.Env):
+    observation_space = spaces.Box(-1.0, 1.0, (4, 4, 3), np.float32)
     action_space = spaces.Discrete(2)
 
 
@@ -293,7 +320,8 @@ class _UnboundedEnv(gym.Env):
 @pytest.mark.parametrize(
     ("env", "match"),
     [
-        (_ImageEnv(), "state vectors .*image observations.*use the env's state observations"),
+        (_ImageEnv(), "84 x 84 image does not allow: resize the frames to 64 x 64.*PixelObservation"),
+        (_FloatVolumeEnv(), "flat state vectors or uint8 images.*FlattenObservation"),
         (_DictEnv(), "flat Box.*FlattenObservation"),
         (_MultiDiscreteEnv(), "Box and Discrete action spaces"),
         (_UnboundedEnv(), "bounded Box"),
@@ -316,6 +344,78 @@ def test_bad_arguments():
         Dreamer("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(unimix=1.0))
     with pytest.raises(ValueError, match="needs an env"):
         Dreamer("MlpPolicy")
+
+
+# ---------------------------------------------------------------------------------------------------- images
+
+
+def test_cnn_encoder_and_decoder_shapes():
+    assert conv_halvings(64, 64) == 4 and conv_halvings(16, 16) == 2 and conv_halvings(32, 48) == 3
+    encoder, decoder = ConvEncoder((3, 64, 64), 4, 10), ConvDecoder(12, (3, 64, 64), 4)
+    assert encoder.out_shape == (32, 4, 4)
+    assert encoder(th.zeros(5, 3, 64, 64)).shape == (5, 10)
+    assert decoder(th.zeros(5, 12)).shape == (5, 3, 64, 64)
+    assert ConvDecoder(12, (1, 32, 48), 4)(th.zeros(2, 12)).shape == (2, 1, 32, 48)
+    for height, width in ((84, 84), (3, 3), (64, 63)):
+        with pytest.raises(ValueError, match="resize the frames to 64 x 64"):
+            conv_halvings(height, width)
+
+
+def test_image_observations_are_stored_as_bytes_and_round_trip(tmp_path):
+    env = PixelSignMatch()
+    model = Dreamer("MlpPolicy", env, seed=0, **{**TINY, "policy_kwargs": {**TINY_POLICY, "cnn_depth": 4}})
+    # SB3 transposes channels-last images for the policy (VecTransposeImage); the replay keeps bytes
+    assert model.observation_space.shape == (1, 16, 16) and model.policy.is_image
+    assert model.replay_buffer.observations.dtype == np.uint8
+    assert model.replay_buffer.observations.shape[-1] == 256
+    model.learn(80)
+    stored = model.replay_buffer.observations[: model.replay_buffer.pos[0], 0]
+    assert set(np.unique(stored)) <= {0, 255} and stored.max() == 255
+    target = model.policy.observation_target(th.as_tensor(stored[:3]))
+    assert target.shape == (3, 256) and float(target.min()) == -0.5 and float(target.max()) == 0.5
+    # predict takes the env's own (channels-last) frames, one or a batch
+    obs, _ = env.reset(seed=0)
+    action, state = model.predict(obs, deterministic=True)
+    assert model.action_space.contains(int(action)) and state[0].shape == (1, 16)
+    batch, _ = model.predict(np.stack([obs, obs]), deterministic=True)
+    assert batch.shape == (2,)
+    model.save(tmp_path / "pixels")
+    loaded = Dreamer.load(tmp_path / "pixels", env=model.get_env())
+    assert np.array_equal(loaded.predict(obs, deterministic=True)[0], action)
+    loaded.learn(20, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 100
+
+
+def test_learns_from_pixels_beating_random():
+    """The SignMatch task seen only through 16 x 16 frames: random 5 / 10, Dreamer from pixels >= 8.5 (the CNN encoder
+    and decoder in the loop)."""
+    model = Dreamer(
+        "MlpPolicy",
+        PixelSignMatch(),
+        seed=0,
+        learning_starts=200,
+        train_freq=4,
+        batch_size=8,
+        sequence_length=12,
+        imagination_horizon=4,
+        gamma=0.9,
+        learning_rate=3e-3,
+        policy_kwargs=dict(
+            net_arch=[32],
+            deter_dim=32,
+            rssm_hidden_dim=32,
+            embed_dim=16,
+            n_bins=63,
+            actor_lr=3e-3,
+            critic_lr=3e-3,
+            cnn_depth=4,
+        ),
+    )
+    model.learn(2000)
+    learned = _sign_match_return(
+        lambda obs, state, start: model.predict(PixelSignMatch()._frame(obs), state, np.array([start]), True)
+    )
+    assert learned >= 8.5, learned
 
 
 # ---------------------------------------------------------------------------------------------------- learning

@@ -1,7 +1,8 @@
 """
 Latent world-model pieces in the DreamerV3 line (https://arxiv.org/abs/2301.04104): the symlog transform, two-hot
-targets on a symlog grid, MLPs with LayerNorm, and a recurrent state-space model (RSSM) with a deterministic GRU
-state and discrete stochastic latents, with the balanced KL losses and free bits.
+targets on a symlog grid, MLPs with LayerNorm, the image encoder and decoder (CNNs), and a recurrent state-space
+model (RSSM) with a deterministic GRU state and discrete stochastic latents, with the balanced KL losses and free
+bits.
 
 Shapes: time-major sequences ``(T, B, ...)``; a latent state is the pair ``(deter (B, deter_dim), stoch (B,
 n_latents * n_classes))``, ``stoch`` a concatenation of one-hot vectors.
@@ -80,6 +81,95 @@ def mlp(n_in: int, hidden: Sequence[int], n_out: int | None, activation_fn: type
     if n_out is not None:
         layers.append(nn.Linear(n_in, n_out))
     return nn.Sequential(*layers)
+
+
+class ChannelNorm(nn.Module):
+    """LayerNorm over the channels of each pixel of ``(N, C, H, W)`` maps (DreamerV3's norm in its CNNs)."""
+
+    def __init__(self, n_channels: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(n_channels)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+
+
+def conv_halvings(height: int, width: int) -> int:
+    """
+    How many stride-2 convolutions (kernel 4, padding 1: each halves an even side exactly) the image CNNs use: halve
+    while the smaller side is above 4 and both sides are even (64 x 64: 4, down to 4 x 4).
+
+    :raises ValueError: for images too small or of odd sides, naming the fix
+    """
+    n = 0
+    while min(height, width) > 4 and height % 2 == 0 and width % 2 == 0:
+        height, width, n = height // 2, width // 2, n + 1
+    if n < 1 or min(height, width) > 4:
+        raise ValueError(
+            f"the image CNN halves the image with stride-2 convolutions down to at most 4 x 4, which a "
+            f"{height * 2**n} x {width * 2**n} image does not allow: resize the frames to 64 x 64 (e.g. "
+            "sb3_mbrl.common.envs.PixelObservation(env, size=64))"
+        )
+    return n
+
+
+class ConvEncoder(nn.Module):
+    """
+    DreamerV3's image encoder: stride-2 convolutions of kernel 4 (64 -> 32 -> 16 -> 8 -> 4 for 64 x 64 frames), widths
+    ``depth * (1, 2, 4, 8, ...)``, each followed by a channel LayerNorm and SiLU, flattened, then a linear map to the
+    embedding. Inputs: images ``(N, C, H, W)`` in ``[-0.5, 0.5]``.
+
+    :param image_shape: ``(C, H, W)``
+    :param depth: width of the first convolution
+    :param embed_dim: size of the embedding
+    """
+
+    def __init__(self, image_shape: Sequence[int], depth: int, embed_dim: int) -> None:
+        super().__init__()
+        n_channels, height, width = (int(x) for x in image_shape)
+        n = conv_halvings(height, width)
+        layers: list[nn.Module] = []
+        for i in range(n):
+            out = depth * 2**i
+            layers += [nn.Conv2d(n_channels, out, 4, stride=2, padding=1, bias=False), ChannelNorm(out), nn.SiLU()]
+            n_channels = out
+        self.convs = nn.Sequential(*layers)
+        self.out_shape = (n_channels, height // 2**n, width // 2**n)
+        self.linear = nn.Linear(n_channels * self.out_shape[1] * self.out_shape[2], embed_dim)
+
+    def forward(self, images: th.Tensor) -> th.Tensor:
+        return self.linear(self.convs(images).flatten(1))
+
+
+class ConvDecoder(nn.Module):
+    """
+    The mirror of :class:`ConvEncoder`: a linear map of the model state to the smallest feature map, stride-2
+    transposed convolutions of kernel 4 (channel LayerNorm and SiLU between them) back to ``(C, H, W)``; the output is
+    the predicted image in ``[-0.5, 0.5]`` units (a Gaussian mean: DreamerV3's MSE on pixels).
+
+    :param feature_dim: size of the model state
+    :param image_shape: ``(C, H, W)``
+    :param depth: width of the encoder's first convolution
+    """
+
+    def __init__(self, feature_dim: int, image_shape: Sequence[int], depth: int) -> None:
+        super().__init__()
+        n_channels, height, width = (int(x) for x in image_shape)
+        n = conv_halvings(height, width)
+        self.in_shape = (depth * 2 ** (n - 1), height // 2**n, width // 2**n)
+        self.linear = nn.Linear(feature_dim, self.in_shape[0] * self.in_shape[1] * self.in_shape[2])
+        layers: list[nn.Module] = []
+        channels = self.in_shape[0]
+        for i in reversed(range(n - 1)):
+            out = depth * 2**i
+            layers += [nn.ConvTranspose2d(channels, out, 4, stride=2, padding=1, bias=False), ChannelNorm(out), nn.SiLU()]
+            channels = out
+        layers.append(nn.ConvTranspose2d(channels, n_channels, 4, stride=2, padding=1))
+        self.deconvs = nn.Sequential(*layers)
+
+    def forward(self, features: th.Tensor) -> th.Tensor:
+        """``(N, feature_dim)`` to images ``(N, C, H, W)``."""
+        return self.deconvs(self.linear(features).reshape(len(features), *self.in_shape))
 
 
 def zero_last_layer(net: nn.Sequential) -> None:

@@ -12,10 +12,23 @@ in a given dtype (``obs_dtype=np.uint8`` keeps image frames at one byte per pixe
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
+
+
+def available_memory_bytes() -> int | None:
+    """The memory the OS says is available (``MemAvailable`` of ``/proc/meminfo``), None where it is not known."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
 
 
 class SequenceBatch(NamedTuple):
@@ -135,3 +148,20 @@ class SequenceReplay:
         for name in ("actions", "rewards", "is_first", "is_terminal", "pos", "full"):
             setattr(out, name, getattr(self, name).copy())
         return out
+
+
+def warn_if_replay_exceeds_memory(replay: SequenceReplay) -> None:
+    """
+    Warn (as SB3's replay buffers do) when a replay, once full, would hold more bytes than the memory available now:
+    its arrays are allocated lazily, so the run would fail or swap only later, when they fill.
+
+    :param replay: the replay to check
+    """
+    available = available_memory_bytes()
+    if available is not None and replay.nbytes > available:
+        warnings.warn(
+            f"the sequence replay holds {replay.nbytes / 1e9:.1f} GB when full ({replay.buffer_size} steps of "
+            f"{replay.observations.itemsize * replay.obs_dim} observation bytes), more than the "
+            f"{available / 1e9:.1f} GB of memory available: lower buffer_size",
+            stacklevel=3,
+        )

@@ -10,15 +10,16 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
 from torch.distributions import Categorical
 from torch.nn import functional as F
 
-from sb3_mbrl.common.latent import RSSMState, symlog
+from sb3_mbrl.common.latent import RSSMState, conv_halvings
 from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
-from sb3_mbrl.common.sequence_replay import SequenceBatch, SequenceReplay
+from sb3_mbrl.common.sequence_replay import SequenceBatch, SequenceReplay, warn_if_replay_exceeds_memory
 from sb3_mbrl.common.utils import check_finite_transition, check_model_based_spaces, dump_rollout_logs
 from sb3_mbrl.dreamer.policies import DreamerPolicy, DreamerState
 
@@ -32,8 +33,8 @@ ACTOR_GRADIENTS = ("auto", "reinforce", "dynamics")
 class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
     """
     Dreamer (DreamerV3): a recurrent latent world model learned from replayed sequences, and an actor-critic trained
-    on trajectories imagined in its latent space. From state vectors (flat Box observations), for Box and Discrete
-    actions.
+    on trajectories imagined in its latent space. From state vectors (flat Box observations) or from images (uint8
+    frames, e.g. 64 x 64, through DreamerV3's CNN encoder and decoder), for Box and Discrete actions.
 
     Paper: https://arxiv.org/abs/2301.04104 (Hafner et al., *Mastering Diverse Domains through World Models*, 2023).
     Original implementation: https://github.com/danijar/dreamerv3
@@ -46,7 +47,8 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
        ``batch_size`` replayed sequences of ``sequence_length`` steps (so ``batch_size * sequence_length *
        gradient_steps / train_freq`` replayed steps per env step, DreamerV3's *train ratio*):
 
-       a. world model: symlog reconstruction of the observations, two-hot reward and binary continuation losses,
+       a. world model: symlog reconstruction of the observations (the pixels in [-0.5, 0.5] for images), two-hot
+          reward and binary continuation losses,
           plus ``kl_dyn_scale`` times the dynamics KL and ``kl_rep_scale`` times the representation KL, each clipped
           below at ``free_nats`` (eq. 5 of the paper);
        b. imagination: from every posterior state of the batch, ``imagination_horizon`` steps of the prior with the
@@ -59,14 +61,15 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
           actions) or through the model's dynamics (Box actions; ``actor_gradient``), plus ``ent_coef`` times the
           actor's entropy.
 
-    Not implemented (yet): image observations (CNN encoder/decoder), the replay of latent states, and the
-    adaptive gradient clipping of the paper (plain norm clipping here).
+    Not implemented (yet): the replay of latent states and the adaptive gradient clipping of the paper (plain norm
+    clipping here).
 
     :param policy: the policy, ``"DreamerPolicy"`` (or ``"MlpPolicy"``, or the class)
-    :param env: the environment to learn from (if registered in Gym, can be str): flat Box observations, bounded Box
-        or Discrete actions
+    :param env: the environment to learn from (if registered in Gym, can be str): flat Box or uint8 image
+        observations, bounded Box or Discrete actions
     :param learning_rate: Adam's learning rate of the world model (a constant or a schedule of the remaining progress)
-    :param buffer_size: capacity of the sequence replay, in steps over all envs (the oldest overwritten)
+    :param buffer_size: capacity of the sequence replay, in steps over all envs (the oldest overwritten; image frames
+        take one byte per pixel: 1,000,000 steps of 64 x 64 x 3 frames are 12.3 GB)
     :param learning_starts: env steps with uniformly random actions before the first update
     :param batch_size: sequences per update
     :param sequence_length: steps per replayed sequence (the paper's 64)
@@ -200,10 +203,17 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
         self.policy = self.policy.to(self.device)
-        self.replay_buffer = SequenceReplay(self.buffer_size, self.policy.obs_dim, self.policy.action_dim, self.n_envs)
+        self.replay_buffer = self._new_replay(self.n_envs)
         seed = self.seed if self.seed is not None else int(cast(int, np.random.SeedSequence().entropy) % 2**62)
         self._sample_rng = np.random.default_rng([seed, _SAMPLE_STREAM])
         self._latent_state = None
+
+    def _new_replay(self, n_envs: int) -> SequenceReplay:
+        """An empty sequence replay of ``buffer_size`` steps (image frames stored as uint8, one byte per pixel)."""
+        obs_dtype = np.uint8 if self.policy.is_image else np.float32
+        replay = SequenceReplay(self.buffer_size, self.policy.obs_dim, self.policy.action_dim, n_envs, obs_dtype)
+        warn_if_replay_exceeds_memory(replay)
+        return replay
 
     def set_random_seed(self, seed: int | None = None) -> None:
         super().set_random_seed(seed)
@@ -251,7 +261,7 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
                 f"Dreamer: the env has {n_envs} envs, the replay {self.replay_buffer.n_envs}: a new, empty replay is used",
                 stacklevel=2,
             )
-            self.replay_buffer = SequenceReplay(self.buffer_size, self.policy.obs_dim, self.policy.action_dim, n_envs)
+            self.replay_buffer = self._new_replay(n_envs)
         if self._last_obs is not last_obs or self._latent_state is None or len(self._latent_state[0]) != n_envs:
             # the env was reset (or the agent loaded): each env starts an episode at self._last_obs
             self._latent_state = self.policy.initial_state(n_envs)
@@ -349,7 +359,7 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
         is_first, is_terminal = tensor(batch.is_first).float(), tensor(batch.is_terminal).float()
         out = policy.rssm.observe(policy.embed(obs), actions, is_first)
         features = th.cat([out.deter, out.stoch], dim=-1)
-        decoder_loss = ((policy.decoder(features) - symlog(obs)) ** 2).sum(-1)
+        decoder_loss = ((policy.decode(features) - policy.observation_target(obs)) ** 2).sum(-1)
         reward_loss = policy.two_hot.loss(policy.reward_head(features), rewards)
         cont_loss = F.binary_cross_entropy_with_logits(
             policy.cont_head(features).squeeze(-1), 1.0 - is_terminal, reduction="none"
@@ -529,17 +539,23 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
 
 
 def check_dreamer_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
-    """Raise one clear ``ValueError`` naming the fix unless the observations are a flat Box and the actions a bounded
-    Box or Discrete."""
-    if isinstance(observation_space, spaces.Box) and (
+    """Raise one clear ``ValueError`` naming the fix unless the observations are a flat Box or uint8 images (``(H, W,
+    C)`` or ``(C, H, W)``, sides the CNN can halve down to 4 x 4, e.g. 64 x 64) and the actions a bounded Box or
+    Discrete."""
+    if isinstance(observation_space, spaces.Box) and is_image_space(observation_space, check_channels=False):
+        shape = observation_space.shape
+        height, width = (shape[1], shape[2]) if is_image_space_channels_first(observation_space) else (shape[0], shape[1])
+        conv_halvings(int(height), int(width))
+    elif isinstance(observation_space, spaces.Box) and (
         observation_space.dtype == np.uint8 or len(observation_space.shape) == 3
     ):
         raise ValueError(
-            f"Dreamer learns from state vectors for now (the CNN encoder for images is not implemented), got image "
-            f"observations {observation_space}: use the env's state observations, or a wrapper that returns a flat "
-            "feature vector."
+            f"Dreamer reads flat state vectors or uint8 images of shape (H, W, C) or (C, H, W), got {observation_space}: "
+            "for frames use sb3_mbrl.common.envs.PixelObservation (64 x 64 uint8), for other arrays a wrapper that "
+            "flattens them to a float vector (gymnasium.wrappers.FlattenObservation)."
         )
-    check_model_based_spaces(observation_space, None, "Dreamer")
+    else:
+        check_model_based_spaces(observation_space, None, "Dreamer")
     check_model_based_spaces(
         None, action_space, "Dreamer", kind="continuous" if isinstance(action_space, spaces.Box) else "model"
     )

@@ -1,7 +1,8 @@
 """
-Dreamer's networks as a Stable-Baselines3 policy: the world model (MLP encoder and decoder of symlog observations, the
-RSSM, the two-hot reward head, the continuation head), the actor and the critic (with its slow EMA copy), their three
-optimisers, and acting with the latent state carried across ``predict`` calls as SB3's recurrent policies do.
+Dreamer's networks as a Stable-Baselines3 policy: the world model (MLP encoder and decoder of symlog observations, or
+CNNs for image observations; the RSSM, the two-hot reward head, the continuation head), the actor and the critic (with
+its slow EMA copy), their three optimisers, and acting with the latent state carried across ``predict`` calls as SB3's
+recurrent policies do.
 
 Paper: https://arxiv.org/abs/2301.04104 (Hafner et al., *Mastering Diverse Domains through World Models*, DreamerV3).
 """
@@ -10,17 +11,18 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.type_aliases import Schedule
 from torch import nn
 from torch.distributions import Categorical, Normal
 
-from sb3_mbrl.common.latent import RSSM, RSSMState, TwoHot, mlp, symlog, zero_last_layer
+from sb3_mbrl.common.latent import RSSM, ConvDecoder, ConvEncoder, RSSMState, TwoHot, mlp, symlog, zero_last_layer
 from sb3_mbrl.common.recurrent import RecurrentPredictMixin
 
 #: the recurrent state carried by :meth:`DreamerPolicy.predict`: ``(deter, stoch, previous action)``, one row per env
@@ -37,7 +39,10 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
 
     - world model: ``e_t = enc(symlog o_t)``, the :class:`~sb3_mbrl.common.latent.RSSM` over ``(e_t, a_{t-1})``, and
       from the model state ``s_t = [h_t, z_t]`` the decoder of ``symlog o_t``, the reward (two-hot on a symlog grid)
-      and the continuation probability ``1 - terminal``;
+      and the continuation probability ``1 - terminal``; for image observations (uint8, channels first or last, e.g.
+      64 x 64 frames of :class:`~sb3_mbrl.common.envs.PixelObservation`) the encoder and decoder are DreamerV3's CNNs
+      (:class:`~sb3_mbrl.common.latent.ConvEncoder`, :class:`~sb3_mbrl.common.latent.ConvDecoder`) on the pixels
+      scaled to ``[-0.5, 0.5]``;
     - actor ``pi(a | s)``: for Box actions a normal with mean ``tanh(.)`` and standard deviation in ``[0.1, 1]``,
       sampled and clipped to ``[-1, 1]``, then rescaled to the bounds; for Discrete actions a categorical mixed with 1 %
       of the uniform distribution, the action fed to the model one-hot;
@@ -48,12 +53,13 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
     ``episode_start`` resets the rows where an episode starts, as sb3-contrib's ``RecurrentPPO`` does.
     ``deterministic=True`` takes the posterior's most likely latents and the actor's mode.
 
-    :param observation_space: the env's observation space (a flat Box)
+    :param observation_space: the env's observation space (a flat Box, or a uint8 image Box)
     :param action_space: the env's action space (bounded Box or Discrete)
     :param lr_schedule: the world model's learning-rate schedule (its value at progress 1 sets Adam's rate)
     :param actor_lr: Adam's learning rate of the actor
     :param critic_lr: Adam's learning rate of the critic
-    :param net_arch: hidden layer sizes of the encoder, the decoder, the heads, the actor and the critic
+    :param net_arch: hidden layer sizes of the encoder and the decoder (flat observations), the heads, the actor and
+        the critic
     :param deter_dim: size of the RSSM's GRU state
     :param n_latents: number of categorical latents of the RSSM
     :param n_classes: classes per latent
@@ -61,6 +67,8 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
     :param embed_dim: size of the observation embedding
     :param unimix: uniform mixture of the latents' and the Discrete actor's categoricals (DreamerV3: 1 %)
     :param n_bins: bins of the two-hot reward and critic heads (DreamerV3: 255)
+    :param cnn_depth: width of the first convolution of the image encoder (doubled at each of its layers; DreamerV3's
+        smallest model: 32); unused for flat observations
     :param adam_eps: Adam's epsilon of the three optimisers
     """
 
@@ -84,6 +92,7 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
         embed_dim: int = 32,
         unimix: float = 0.01,
         n_bins: int = 255,
+        cnn_depth: int = 16,
         adam_eps: float = 1e-6,
     ) -> None:
         super().__init__(observation_space, action_space, squash_output=False)
@@ -93,7 +102,18 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
         self.deter_dim, self.n_latents, self.n_classes = int(deter_dim), int(n_latents), int(n_classes)
         self.rssm_hidden_dim, self.embed_dim = int(rssm_hidden_dim), int(embed_dim)
         self.unimix, self.n_bins, self.adam_eps = float(unimix), int(n_bins), float(adam_eps)
+        self.cnn_depth = int(cnn_depth)
         self.obs_dim = int(np.prod(observation_space.shape))
+        # image observations: the CNNs read (C, H, W) in [-0.5, 0.5]; the replay keeps the env's layout, flattened
+        self.is_image = is_image_space(observation_space, check_channels=False)
+        self.channels_first = self.is_image and is_image_space_channels_first(cast(spaces.Box, observation_space))
+        if self.is_image:
+            height, width, n_channels = observation_space.shape
+            if self.channels_first:
+                n_channels, height, width = observation_space.shape
+            self.image_shape: tuple[int, int, int] | None = (int(n_channels), int(height), int(width))
+        else:
+            self.image_shape = None
         self.discrete = isinstance(action_space, spaces.Discrete)
         if isinstance(action_space, spaces.Discrete):
             self.action_dim = int(action_space.n)
@@ -102,12 +122,20 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
             self.action_dim = int(np.prod(action_space.shape))
 
         # world model
-        self.encoder = mlp(self.obs_dim, self.net_arch, self.embed_dim)
+        self.encoder: nn.Module
+        if self.image_shape is not None:
+            self.encoder = ConvEncoder(self.image_shape, self.cnn_depth, self.embed_dim)
+        else:
+            self.encoder = mlp(self.obs_dim, self.net_arch, self.embed_dim)
         self.rssm = RSSM(
             self.embed_dim, self.action_dim, self.deter_dim, self.n_latents, self.n_classes, self.rssm_hidden_dim, self.unimix
         )
         feat = self.rssm.feature_dim
-        self.decoder = mlp(feat, self.net_arch, self.obs_dim)
+        self.decoder: nn.Module
+        if self.image_shape is not None:
+            self.decoder = ConvDecoder(feat, self.image_shape, self.cnn_depth)
+        else:
+            self.decoder = mlp(feat, self.net_arch, self.obs_dim)
         self.reward_head = mlp(feat, self.net_arch, self.n_bins)
         self.cont_head = mlp(feat, self.net_arch, 1)
         self.two_hot = TwoHot(self.n_bins)
@@ -143,6 +171,7 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
             embed_dim=self.embed_dim,
             unimix=self.unimix,
             n_bins=self.n_bins,
+            cnn_depth=self.cnn_depth,
             adam_eps=self.adam_eps,
             lr_schedule=self._dummy_schedule,
         )
@@ -150,9 +179,37 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
 
     # ------------------------------------------------------------------ networks
 
+    def observation_target(self, obs: th.Tensor) -> th.Tensor:
+        """
+        What the encoder reads and the decoder predicts, flat: ``symlog`` of the observations, or for images the
+        pixels in ``[-0.5, 0.5]`` as ``(C, H, W)`` flattened.
+
+        :param obs: flat observations as stored ``(..., obs_dim)`` (images in the env's layout)
+        :return: ``(..., obs_dim)``
+        """
+        if self.image_shape is None:
+            return symlog(obs.float())
+        lead = obs.shape[:-1]
+        images = obs.float().reshape(-1, *(self.observation_space.shape or ())) / 255.0 - 0.5
+        if not self.channels_first:
+            images = images.permute(0, 3, 1, 2)
+        return images.reshape(*lead, self.obs_dim)
+
     def embed(self, obs: th.Tensor) -> th.Tensor:
-        """The encoder on ``symlog`` observations (any leading shape, flat observations last)."""
-        return self.encoder(symlog(obs.float()))
+        """The encoder on flat observations ``(..., obs_dim)`` (``symlog``; images scaled, see
+        :meth:`observation_target`): ``(..., embed_dim)``."""
+        target = self.observation_target(obs)
+        if self.image_shape is None:
+            return self.encoder(target)
+        lead = target.shape[:-1]
+        return self.encoder(target.reshape(-1, *self.image_shape)).reshape(*lead, self.embed_dim)
+
+    def decode(self, features: th.Tensor) -> th.Tensor:
+        """The decoder's prediction of :meth:`observation_target` from model states ``(..., feature_dim)``."""
+        if self.image_shape is None:
+            return self.decoder(features)
+        lead = features.shape[:-1]
+        return self.decoder(features.reshape(-1, features.shape[-1])).reshape(*lead, self.obs_dim)
 
     def actor_dist(self, features: th.Tensor) -> Categorical | Normal:
         """``pi(. | s)``: a categorical with 1 % uniform mixture, or a normal with mean in [-1, 1] (see the class)."""
