@@ -274,6 +274,9 @@ def test_pixel_observation_renders_classic_control():
     assert gray.observation_space.shape == (32, 48, 1) and gray.reset(seed=0)[0].shape == (32, 48, 1)
     with pytest.raises(ValueError, match='render_mode="rgb_array"'):
         PixelObservation(gym.make("CartPole-v1"))
+    for env_id in ("sb3_mbrl/PendulumPixels-v1", "sb3_mbrl/CartPolePixels-v1"):  # registered for zoo entries
+        registered = gym.make(env_id)
+        assert registered.observation_space.shape == (64, 64, 3) and registered.reset(seed=0)[0].shape == (64, 64, 3)
 
 
 def test_learns_from_pixels_with_the_cnn_vae():

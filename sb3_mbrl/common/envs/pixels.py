@@ -72,3 +72,15 @@ def make_pixel_env(env_id: str, size: int | tuple[int, int] = 64, grayscale: boo
     :param kwargs: further arguments of ``gymnasium.make``
     """
     return PixelObservation(gym.make(env_id, render_mode="rgb_array", **kwargs), size=size, grayscale=grayscale)
+
+
+#: registered pixel versions of classic-control tasks (64 x 64 RGB frames, :func:`make_pixel_env`), for rl-zoo3 entries
+PIXEL_ENV_IDS = {"sb3_mbrl/PendulumPixels-v1": "Pendulum-v1", "sb3_mbrl/CartPolePixels-v1": "CartPole-v1"}
+
+
+def register_pixel_envs() -> None:
+    """Register ``sb3_mbrl/PendulumPixels-v1`` and ``sb3_mbrl/CartPolePixels-v1``: ``make_pixel_env(env_id, 64)`` of
+    the classic-control task, its time limit included; idempotent."""
+    for env_id, base_id in PIXEL_ENV_IDS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="sb3_mbrl.common.envs.pixels:make_pixel_env", kwargs=dict(env_id=base_id))
