@@ -5,6 +5,8 @@ Dreamer from state vectors against model-free baselines on the same budget (issu
   defaults); target: Dreamer >= -250 by 20,000 env steps.
 - CartPole-v1: Dreamer against SB3 DQN with rl-zoo3's ``dqn.yml`` CartPole-v1 setting; target: >= 475 within
   50,000 env steps.
+- InvertedPendulum-v5: Dreamer against SB3 SAC with ``learning_rate=1e-3`` (rl-zoo3 has no entry for it); target:
+  >= 950 (20,000 env steps here).
 
 Every ``--eval-freq`` env steps, :class:`~stable_baselines3.common.callbacks.EvalCallback` runs 10 deterministic
 episodes on a separate env (seeded ``seed + 100``); the CPU seconds of the process (``time.process_time``) are
@@ -54,6 +56,13 @@ TASKS: dict[str, dict[str, Any]] = {
         # small updates, often: 8 x 16-step sequences every 4 env steps (a train ratio of 32 replayed steps per env step)
         dreamer=dict(gamma=0.99, learning_starts=1000, batch_size=8, sequence_length=16, train_freq=4),
         baseline=("sac", SAC, dict(learning_rate=1e-3)),  # rl_zoo3/hyperparams/sac.yml
+    ),
+    "InvertedPendulum-v5": dict(
+        steps=20_000,
+        target=950.0,
+        dreamer=dict(gamma=0.99, learning_starts=1000, batch_size=8, sequence_length=16, train_freq=4),
+        # rl-zoo3 has no MuJoCo InvertedPendulum entry for SAC: its defaults with lr 1e-3 (as mbpo_defaults.py)
+        baseline=("sac", SAC, dict(learning_rate=1e-3)),
     ),
     "CartPole-v1": dict(
         steps=50_000,

@@ -281,6 +281,44 @@ def test_save_load_round_trip_and_continue(tmp_path):
     assert loaded.num_timesteps == 210 and loaded._n_updates > model._n_updates - 1
 
 
+def test_observations_are_standardised_with_the_stored_statistics():
+    on = {**TINY, "policy_kwargs": {**TINY_POLICY, "normalize_observations": True}}
+    model = Dreamer("MlpPolicy", "CartPole-v1", seed=0, **on)
+    model.learn(120)
+    replay = model.replay_buffer
+    stored = replay.observations[: replay.pos[0], 0].astype(np.float64)
+    assert len(stored) > 120  # every step plus the first observation of every episode
+    # each training round sets the policy's statistics to those of every observation stored so far
+    model.train(1, 4)
+    assert np.allclose(model.policy.obs_mean.numpy(), stored.mean(0), atol=1e-5)
+    assert np.allclose(model.policy.obs_std.numpy(), stored.std(0), rtol=1e-3)
+    obs = th.as_tensor(stored[:5], dtype=th.float32)
+    assert th.allclose(model.policy.observation_target(obs), symlog((obs - model.policy.obs_mean) / model.policy.obs_std))
+    # off (the default): the plain symlog of DreamerV3
+    plain = Dreamer("MlpPolicy", "CartPole-v1", seed=0, **TINY)
+    plain.learn(60)
+    assert th.equal(plain.policy.obs_mean, th.zeros(4)) and th.equal(plain.policy.obs_std, th.ones(4))
+    # an agent saved before the statistics existed loads with the identity, i.e. as it was trained
+    state = {k: v for k, v in model.policy.state_dict().items() if k not in ("obs_mean", "obs_std")}
+    model.policy.load_state_dict(state)
+    assert th.equal(model.policy.obs_mean, th.zeros(4)) and th.equal(model.policy.obs_std, th.ones(4))
+
+
+def test_cont_pos_weight_weighs_the_terminal_records():
+    model = Dreamer("MlpPolicy", "CartPole-v1", seed=0, **TINY)
+    model.learn(150)  # random CartPole episodes: a terminal record every ~20 steps
+    batch = model.replay_buffer.sample(32, 8, np.random.default_rng(0))
+    assert batch.is_terminal.any()
+    th.manual_seed(0)
+    _, plain, _, _ = model.world_model_loss(batch)
+    model.cont_pos_weight = 5.0
+    th.manual_seed(0)
+    _, weighted, _, _ = model.world_model_loss(batch)
+    # the same features (same latent samples): only the terminal records' BCE is multiplied, so the mean grows
+    assert float(weighted["cont_loss"]) > float(plain["cont_loss"])
+    assert th.allclose(weighted["decoder_loss"], plain["decoder_loss"])
+
+
 def test_one_seed_gives_one_run():
     def run():
         model = Dreamer("MlpPolicy", "CartPole-v1", seed=3, **TINY)
@@ -344,6 +382,8 @@ def test_bad_arguments():
         Dreamer("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(unimix=1.0))
     with pytest.raises(ValueError, match="needs an env"):
         Dreamer("MlpPolicy")
+    with pytest.raises(ValueError, match="cont_pos_weight"):
+        Dreamer("MlpPolicy", "CartPole-v1", cont_pos_weight=0.0)
 
 
 # ---------------------------------------------------------------------------------------------------- images

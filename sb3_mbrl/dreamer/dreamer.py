@@ -11,6 +11,7 @@ from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import polyak_update
@@ -82,6 +83,10 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
     :param kl_dyn_scale: weight of the dynamics KL ``KL(sg(q) || p)`` (the paper's 0.5)
     :param kl_rep_scale: weight of the representation KL ``KL(q || sg(p))`` (the paper's 0.1)
     :param free_nats: free bits: the KL losses are clipped below at this many nats (the paper's 1)
+    :param cont_pos_weight: weight of the terminal records in the continuation head's binary cross-entropy (1: the
+        paper's plain loss). Terminations are rare once the policy is good (CartPole: 1 record in 200-500), and with
+        weight 1 the head can predict "continue" at the terminal states themselves; above 1 it trades missed
+        terminations for false ones
     :param slow_critic_tau: EMA rate of the slow critic, per update (the paper's 0.02)
     :param slow_critic_reg: weight of the regulariser of the critic towards the slow critic (the paper's 1)
     :param return_norm_decay: EMA decay of the returns' percentile range (the paper's 0.99)
@@ -124,6 +129,7 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
         kl_dyn_scale: float = 0.5,
         kl_rep_scale: float = 0.1,
         free_nats: float = 1.0,
+        cont_pos_weight: float = 1.0,
         slow_critic_tau: float = 0.02,
         slow_critic_reg: float = 1.0,
         return_norm_decay: float = 0.99,
@@ -150,6 +156,8 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if actor_gradient not in ACTOR_GRADIENTS:
             raise ValueError(f"actor_gradient must be one of {ACTOR_GRADIENTS}, got {actor_gradient!r}")
+        if not cont_pos_weight > 0.0:
+            raise ValueError(f"cont_pos_weight must be > 0, got {cont_pos_weight}")
         if not 0.0 <= gae_lambda <= 1.0 or not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1] and gae_lambda in [0, 1], got {gamma}, {gae_lambda}")
         super().__init__(
@@ -183,6 +191,7 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
         self.kl_dyn_scale = kl_dyn_scale
         self.kl_rep_scale = kl_rep_scale
         self.free_nats = free_nats
+        self.cont_pos_weight = float(cont_pos_weight)
         self.slow_critic_tau = slow_critic_tau
         self.slow_critic_reg = slow_critic_reg
         self.return_norm_decay = return_norm_decay
@@ -204,6 +213,8 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
         self.policy = self.policy.to(self.device)
         self.replay_buffer = self._new_replay(self.n_envs)
+        # statistics of every stored observation, for the policy's normalize_observations
+        self.obs_rms = RunningMeanStd(shape=(self.policy.obs_dim,))
         seed = self.seed if self.seed is not None else int(cast(int, np.random.SeedSequence().entropy) % 2**62)
         self._sample_rng = np.random.default_rng([seed, _SAMPLE_STREAM])
         self._latent_state = None
@@ -268,6 +279,8 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
             self._last_episode_starts = np.ones(n_envs, dtype=bool)
             for i, row in enumerate(cast(np.ndarray, self._last_obs)):
                 self.replay_buffer.add(i, row, np.zeros(self.policy.action_dim), 0.0, True, False)
+            if not self.policy.is_image:
+                self.obs_rms.update(np.asarray(self._last_obs, dtype=np.float64).reshape(n_envs, -1))
         callback.on_training_start(locals(), globals())
         callback.on_rollout_start()
         while self.num_timesteps < total_timesteps:
@@ -333,12 +346,17 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
     def _store(
         self, new_obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, dones: np.ndarray, infos: list[dict]
     ) -> None:
+        stored = []
         for i in range(len(new_obs)):
             terminated = bool(dones[i]) and not infos[i].get("TimeLimit.truncated", False)
             obs = infos[i]["terminal_observation"] if dones[i] else new_obs[i]
             self.replay_buffer.add(i, obs, actions[i], float(rewards[i]), False, terminated)
+            stored.append(obs)
             if dones[i]:  # the VecEnv reset the env: new_obs[i] starts the next episode
                 self.replay_buffer.add(i, new_obs[i], np.zeros(self.policy.action_dim), 0.0, True, False)
+                stored.append(new_obs[i])
+        if not self.policy.is_image:  # the statistics of exactly the stored observations
+            self.obs_rms.update(np.asarray(stored, dtype=np.float64).reshape(len(stored), -1))
 
     # ------------------------------------------------------------------ losses
 
@@ -364,6 +382,8 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
         cont_loss = F.binary_cross_entropy_with_logits(
             policy.cont_head(features).squeeze(-1), 1.0 - is_terminal, reduction="none"
         )
+        if self.cont_pos_weight != 1.0:  # the terminal records (continuation target 0) weigh cont_pos_weight
+            cont_loss = cont_loss * (1.0 + (self.cont_pos_weight - 1.0) * is_terminal)
         dyn_loss, rep_loss, kl = policy.rssm.kl_losses(out.post_logits, out.prior_logits, self.free_nats)
         loss = (decoder_loss + reward_loss + cont_loss + self.kl_dyn_scale * dyn_loss + self.kl_rep_scale * rep_loss).mean()
         parts = dict(
@@ -432,6 +452,9 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
         policy = self.policy
         policy.set_training_mode(True)
         self._update_learning_rate(policy.model_optimizer)
+        rms = getattr(self, "obs_rms", None)  # None: an agent saved before the statistics existed keeps its own
+        if rms is not None and rms.count > 1:
+            policy.set_observation_stats(rms.mean, np.maximum(np.sqrt(rms.var), 1e-3))
         totals: dict[str, list[float]] = {}
         for _ in range(gradient_steps):
             batch = self.replay_buffer.sample(batch_size, self.sequence_length, self._sample_rng)

@@ -37,9 +37,10 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
     Dreamer's world model, actor and critic (DreamerV3, https://arxiv.org/abs/2301.04104), small MLPs with LayerNorm
     and SiLU.
 
-    - world model: ``e_t = enc(symlog o_t)``, the :class:`~sb3_mbrl.common.latent.RSSM` over ``(e_t, a_{t-1})``, and
-      from the model state ``s_t = [h_t, z_t]`` the decoder of ``symlog o_t``, the reward (two-hot on a symlog grid)
-      and the continuation probability ``1 - terminal``; for image observations (uint8, channels first or last, e.g.
+    - world model: ``e_t = enc(symlog o_t)`` (``o_t`` standardised per dimension first), the
+      :class:`~sb3_mbrl.common.latent.RSSM` over ``(e_t, a_{t-1})``, and from the model state ``s_t = [h_t, z_t]``
+      the decoder of ``symlog o_t``, the reward (two-hot on a symlog grid) and the continuation probability
+      ``1 - terminal``; for image observations (uint8, channels first or last, e.g.
       64 x 64 frames of :class:`~sb3_mbrl.common.envs.PixelObservation`) the encoder and decoder are DreamerV3's CNNs
       (:class:`~sb3_mbrl.common.latent.ConvEncoder`, :class:`~sb3_mbrl.common.latent.ConvDecoder`) on the pixels
       scaled to ``[-0.5, 0.5]``;
@@ -67,6 +68,12 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
     :param embed_dim: size of the observation embedding
     :param unimix: uniform mixture of the latents' and the Discrete actor's categoricals (DreamerV3: 1 %)
     :param n_bins: bins of the two-hot reward and critic heads (DreamerV3: 255)
+    :param normalize_observations: for flat observations, standardise them per dimension before the ``symlog``
+        (``symlog((o - mean) / std)`` is what the encoder reads and the decoder predicts; the mean and std are those of
+        every observation stored so far, set by the algorithm before each training round). Without it (DreamerV3's
+        plain symlog, the default), a dimension of small range weighs next to nothing in the reconstruction loss and
+        the latent state barely resolves it (CartPole's cart position: a reconstruction error of 0.11 against an
+        on-policy spread of 0.045). Unused for images.
     :param cnn_depth: width of the first convolution of the image encoder (doubled at each of its layers; DreamerV3's
         smallest model: 32); unused for flat observations
     :param adam_eps: Adam's epsilon of the three optimisers
@@ -74,6 +81,8 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
 
     return_low: th.Tensor
     return_high: th.Tensor
+    obs_mean: th.Tensor
+    obs_std: th.Tensor
 
     state_description = "Dreamer's state is the (deter, stoch, previous action) tuple"
 
@@ -92,6 +101,7 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
         embed_dim: int = 32,
         unimix: float = 0.01,
         n_bins: int = 255,
+        normalize_observations: bool = False,
         cnn_depth: int = 16,
         adam_eps: float = 1e-6,
     ) -> None:
@@ -103,6 +113,7 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
         self.rssm_hidden_dim, self.embed_dim = int(rssm_hidden_dim), int(embed_dim)
         self.unimix, self.n_bins, self.adam_eps = float(unimix), int(n_bins), float(adam_eps)
         self.cnn_depth = int(cnn_depth)
+        self.normalize_observations = bool(normalize_observations)
         self.obs_dim = int(np.prod(observation_space.shape))
         # image observations: the CNNs read (C, H, W) in [-0.5, 0.5]; the replay keeps the env's layout, flattened
         self.is_image = is_image_space(observation_space, check_channels=False)
@@ -148,10 +159,25 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
         # percentile-range statistics of the imagined returns (their EMA), saved with the parameters
         self.register_buffer("return_low", th.zeros(()))
         self.register_buffer("return_high", th.zeros(()))
+        # per-dimension statistics of the flat observations (normalize_observations; identity until set)
+        self.register_buffer("obs_mean", th.zeros(self.obs_dim))
+        self.register_buffer("obs_std", th.ones(self.obs_dim))
 
         self.model_optimizer = th.optim.Adam(self.world_model_parameters(), lr=lr_schedule(1), eps=self.adam_eps)
         self.actor_optimizer = th.optim.Adam(self.actor.parameters(), lr=self.actor_lr, eps=self.adam_eps)
         self.critic_optimizer = th.optim.Adam(self.critic.parameters(), lr=self.critic_lr, eps=self.adam_eps)
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        # agents saved before the observation statistics existed: the identity (what they were trained with)
+        state_dict.setdefault(prefix + "obs_mean", th.zeros(self.obs_dim))
+        state_dict.setdefault(prefix + "obs_std", th.ones(self.obs_dim))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def set_observation_stats(self, mean: np.ndarray, std: np.ndarray) -> None:
+        """Set the statistics of :attr:`normalize_observations` (no-op for images or when it is off)."""
+        if self.image_shape is None and self.normalize_observations:
+            self.obs_mean.copy_(th.as_tensor(np.asarray(mean).reshape(-1), dtype=th.float32))
+            self.obs_std.copy_(th.as_tensor(np.asarray(std).reshape(-1), dtype=th.float32))
 
     def world_model_parameters(self) -> list[nn.Parameter]:
         """The parameters the world-model loss trains (encoder, RSSM, decoder, reward and continuation heads)."""
@@ -171,6 +197,7 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
             embed_dim=self.embed_dim,
             unimix=self.unimix,
             n_bins=self.n_bins,
+            normalize_observations=self.normalize_observations,
             cnn_depth=self.cnn_depth,
             adam_eps=self.adam_eps,
             lr_schedule=self._dummy_schedule,
@@ -181,14 +208,14 @@ class DreamerPolicy(RecurrentPredictMixin, BasePolicy):
 
     def observation_target(self, obs: th.Tensor) -> th.Tensor:
         """
-        What the encoder reads and the decoder predicts, flat: ``symlog`` of the observations, or for images the
-        pixels in ``[-0.5, 0.5]`` as ``(C, H, W)`` flattened.
+        What the encoder reads and the decoder predicts, flat: ``symlog`` of the observations (standardised first,
+        see ``normalize_observations``), or for images the pixels in ``[-0.5, 0.5]`` as ``(C, H, W)`` flattened.
 
         :param obs: flat observations as stored ``(..., obs_dim)`` (images in the env's layout)
         :return: ``(..., obs_dim)``
         """
         if self.image_shape is None:
-            return symlog(obs.float())
+            return symlog((obs.float() - self.obs_mean) / self.obs_std)
         lead = obs.shape[:-1]
         images = obs.float().reshape(-1, *(self.observation_space.shape or ())) / 255.0 - 0.5
         if not self.channels_first:
