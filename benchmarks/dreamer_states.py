@@ -103,13 +103,19 @@ class CpuClock(BaseCallback):
 
 
 def run(
-    env_id: str, algo: str, seed: int, steps: int, eval_freq: int, log_dir: Path | None = None
+    env_id: str,
+    algo: str,
+    seed: int,
+    steps: int,
+    eval_freq: int,
+    log_dir: Path | None = None,
+    dreamer_kwargs: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     task = TASKS[env_id]
     th.manual_seed(seed)
     if algo == "dreamer":
-        model: Any = Dreamer("MlpPolicy", env_id, seed=seed, **task["dreamer"])
-        settings = task["dreamer"]
+        settings = {**task["dreamer"], **(dreamer_kwargs or {})}
+        model: Any = Dreamer("MlpPolicy", env_id, seed=seed, **settings)
     else:
         _, cls, settings = task["baseline"]
         model = cls("MlpPolicy", env_id, seed=seed, **settings)
@@ -194,6 +200,9 @@ def main(argv: list[str] | None = None) -> None:
         "--append", action="store_true", help="add the runs to those of an earlier --out JSON (same env, algo, seed: replaced)"
     )
     parser.add_argument(
+        "--dreamer-kwargs", type=json.loads, default={}, help="JSON: Dreamer arguments replacing the task's (an ablation)"
+    )
+    parser.add_argument(
         "--log-dir", type=Path, default=None, help="write each run's training losses (SB3's CSV logger) under this folder"
     )
     args = parser.parse_args(argv)
@@ -211,7 +220,9 @@ def main(argv: list[str] | None = None) -> None:
         for algo in args.algos:
             name = "dreamer" if algo == "dreamer" else TASKS[env_id]["baseline"][0]
             for seed in args.seeds:
-                result = run(env_id, name, seed, args.steps or TASKS[env_id]["steps"], args.eval_freq, args.log_dir)
+                result = run(
+                    env_id, name, seed, args.steps or TASKS[env_id]["steps"], args.eval_freq, args.log_dir, args.dreamer_kwargs
+                )
                 result["command"] = command
                 result["machine"] = machine()
                 report["runs"] = [r for r in report["runs"] if (r["env_id"], r["algo"], r["seed"]) != (env_id, name, seed)] + [

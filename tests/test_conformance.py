@@ -91,6 +91,12 @@ CASES = [
                            n_bins=31),
         batch_size=4, sequence_length=8, imagination_horizon=3, learning_starts=100, train_freq=10,
     ), policy="DreamerPolicy"),
+    # from 64 x 64 frames: the CNN encoder and decoder, the replay in bytes
+    Case(Dreamer, "sb3_mbrl/CartPolePixels-v1", dict(
+        policy_kwargs=dict(net_arch=[16], deter_dim=16, n_latents=4, n_classes=4, rssm_hidden_dim=16, embed_dim=8,
+                           n_bins=31, cnn_depth=4),
+        batch_size=4, sequence_length=8, imagination_horizon=3, learning_starts=100, train_freq=10, buffer_size=2000,
+    ), policy="DreamerPolicy", label="Dreamer-pixels"),
     # one env: CMA-ES scores its candidates on whole real episodes, one after another
     Case(WorldModels, "CartPole-v1", dict(
         policy_kwargs=dict(z_dim=4, hidden_dim=8, n_mixtures=3, net_arch=[16]), learning_starts=100,
