@@ -19,6 +19,9 @@ CartPole-v1:
   batch_size: 8
   sequence_length: 16
   train_freq: 4
+  # the cart leaves the track unseen without these (benchmarks/README.md, "Why Dreamer's CartPole curve falls")
+  cont_pos_weight: 10
+  policy_kwargs: "dict(normalize_observations=True)"
 
 # from 64 x 64 RGB frames (sb3_mbrl.common.envs.make_pixel_env; needs the `pixels` extra): the CNN encoder and
 # decoder (policy_kwargs cnn_depth, 16 by default), the rest as from states; benchmarks/dreamer_pixels.py
