@@ -31,7 +31,6 @@ import datetime
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -39,13 +38,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecTransposeImage
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from dreamer_states import TASKS, CpuClock, machine  # noqa: E402
+from dreamer_states import TASKS, CpuClock, evaluation_callback, machine  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from sb3_mbrl import Dreamer  # noqa: E402
@@ -73,15 +71,7 @@ def run_dreamer(arm: str, seed: int, steps: int, eval_freq: int, log_dir: Path |
     monitor.reset(seed=seed + 100)
     # the same wrappers as the training env (SB3 transposes image frames to channels first)
     eval_env = VecTransposeImage(DummyVecEnv([lambda: monitor])) if arm == "pixels" else DummyVecEnv([lambda: monitor])
-    evaluation = EvalCallback(
-        eval_env,
-        eval_freq=eval_freq,
-        n_eval_episodes=10,
-        deterministic=True,
-        callback_after_eval=clock,
-        verbose=0,
-        log_path=tempfile.mkdtemp(),
-    )
+    evaluation = evaluation_callback(eval_env, eval_freq, clock)
     model.learn(steps, callback=evaluation)
     returns = [list(map(float, r)) for r in evaluation.evaluations_results]
     return dict(

@@ -102,6 +102,19 @@ class CpuClock(BaseCallback):
         return True
 
 
+def evaluation_callback(eval_env: Any, eval_freq: int, clock: CpuClock) -> EvalCallback:
+    """10 deterministic episodes every ``eval_freq`` env steps, the CPU clock read after each evaluation."""
+    return EvalCallback(
+        eval_env,
+        eval_freq=eval_freq,
+        n_eval_episodes=10,
+        deterministic=True,
+        callback_after_eval=clock,
+        verbose=0,
+        log_path=tempfile.mkdtemp(),
+    )
+
+
 def run(
     env_id: str,
     algo: str,
@@ -125,15 +138,7 @@ def run(
     clock = CpuClock(start_cpu)
     eval_env = Monitor(gym.make(env_id))
     eval_env.reset(seed=seed + 100)
-    evaluation = EvalCallback(
-        eval_env,
-        eval_freq=eval_freq,
-        n_eval_episodes=10,
-        deterministic=True,
-        callback_after_eval=clock,
-        verbose=0,
-        log_path=tempfile.mkdtemp(),
-    )
+    evaluation = evaluation_callback(eval_env, eval_freq, clock)
     model.learn(steps, callback=evaluation)
     returns = [list(map(float, r)) for r in evaluation.evaluations_results]
     means = [float(np.mean(r)) for r in returns]

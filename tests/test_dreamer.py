@@ -43,6 +43,21 @@ class SignMatch(gym.Env):
         return np.array([self.sign], np.float32), reward, False, self.t >= 10, {}
 
 
+#: Dreamer's settings of the SignMatch learning checks (from the state and from frames)
+SIGN_MATCH: dict = dict(
+    learning_starts=200,
+    train_freq=4,
+    batch_size=8,
+    sequence_length=12,
+    imagination_horizon=4,
+    gamma=0.9,
+    learning_rate=3e-3,
+    policy_kwargs=dict(
+        net_arch=[32], deter_dim=32, rssm_hidden_dim=32, embed_dim=16, n_bins=63, actor_lr=3e-3, critic_lr=3e-3
+    ),
+)
+
+
 class PixelSignMatch(SignMatch):
     """SignMatch seen as a 16 x 16 grayscale frame: the left half lit for +1, the right half for -1 (channels last)."""
 
@@ -429,28 +444,8 @@ def test_image_observations_are_stored_as_bytes_and_round_trip(tmp_path):
 def test_learns_from_pixels_beating_random():
     """The SignMatch task seen only through 16 x 16 frames: random 5 / 10, Dreamer from pixels >= 8.5 (the CNN encoder
     and decoder in the loop)."""
-    model = Dreamer(
-        "MlpPolicy",
-        PixelSignMatch(),
-        seed=0,
-        learning_starts=200,
-        train_freq=4,
-        batch_size=8,
-        sequence_length=12,
-        imagination_horizon=4,
-        gamma=0.9,
-        learning_rate=3e-3,
-        policy_kwargs=dict(
-            net_arch=[32],
-            deter_dim=32,
-            rssm_hidden_dim=32,
-            embed_dim=16,
-            n_bins=63,
-            actor_lr=3e-3,
-            critic_lr=3e-3,
-            cnn_depth=4,
-        ),
-    )
+    kwargs = {**SIGN_MATCH, "policy_kwargs": {**SIGN_MATCH["policy_kwargs"], "cnn_depth": 4}}
+    model = Dreamer("MlpPolicy", PixelSignMatch(), seed=0, **kwargs)
     model.learn(2000)
     learned = _sign_match_return(
         lambda obs, state, start: model.predict(PixelSignMatch()._frame(obs), state, np.array([start]), True)
@@ -477,21 +472,7 @@ def test_learns_sign_match_beating_random():
     """A one-step credit assignment in imagination (REINFORCE, Discrete actions): random 5 / 10, Dreamer >= 8.5.
     About 17 CPU-seconds."""
     start = time.process_time()
-    model = Dreamer(
-        "MlpPolicy",
-        SignMatch(),
-        seed=0,
-        learning_starts=200,
-        train_freq=4,
-        batch_size=8,
-        sequence_length=12,
-        imagination_horizon=4,
-        gamma=0.9,
-        learning_rate=3e-3,
-        policy_kwargs=dict(
-            net_arch=[32], deter_dim=32, rssm_hidden_dim=32, embed_dim=16, n_bins=63, actor_lr=3e-3, critic_lr=3e-3
-        ),
-    )
+    model = Dreamer("MlpPolicy", SignMatch(), seed=0, **SIGN_MATCH)
     model.learn(2000)  # seed 0 measured: 5.05 (one action always) up to 1,200 steps, 10.0 at 1,600
     rng = np.random.default_rng(0)
     random_return = _sign_match_return(lambda obs, state, start: (int(rng.integers(2)), None))
