@@ -296,7 +296,7 @@ def test_save_load_round_trip_and_continue(tmp_path):
     assert loaded.num_timesteps == 210 and loaded._n_updates > model._n_updates - 1
 
 
-def test_observations_are_standardised_with_the_stored_statistics():
+def test_observations_are_standardised_with_the_stored_statistics(tmp_path):
     on = {**TINY, "policy_kwargs": {**TINY_POLICY, "normalize_observations": True}}
     model = Dreamer("MlpPolicy", "CartPole-v1", seed=0, **on)
     model.learn(120)
@@ -309,6 +309,11 @@ def test_observations_are_standardised_with_the_stored_statistics():
     assert np.allclose(model.policy.obs_std.numpy(), stored.std(0), rtol=1e-3)
     obs = th.as_tensor(stored[:5], dtype=th.float32)
     assert th.allclose(model.policy.observation_target(obs), symlog((obs - model.policy.obs_mean) / model.policy.obs_std))
+    # saved and loaded mid-run: the statistics go on from the saved ones
+    model.save(tmp_path / "normalised")
+    loaded = Dreamer.load(tmp_path / "normalised", env=model.get_env())
+    assert loaded.obs_rms.count == model.obs_rms.count and np.array_equal(loaded.obs_rms.mean, model.obs_rms.mean)
+    assert th.equal(loaded.policy.obs_mean, model.policy.obs_mean)
     # off (the default): the plain symlog of DreamerV3
     plain = Dreamer("MlpPolicy", "CartPole-v1", seed=0, **TINY)
     plain.learn(60)

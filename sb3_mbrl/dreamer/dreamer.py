@@ -213,8 +213,10 @@ class Dreamer(ClearLoadErrorsMixin, BaseAlgorithm):
         self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
         self.policy = self.policy.to(self.device)
         self.replay_buffer = self._new_replay(self.n_envs)
-        # statistics of every stored observation, for the policy's normalize_observations
-        self.obs_rms = RunningMeanStd(shape=(self.policy.obs_dim,))
+        # statistics of every stored observation, for the policy's normalize_observations (load() keeps the saved ones)
+        saved = getattr(self, "obs_rms", None)
+        if not (isinstance(saved, RunningMeanStd) and saved.mean.shape == (self.policy.obs_dim,)):
+            self.obs_rms = RunningMeanStd(shape=(self.policy.obs_dim,))
         seed = self.seed if self.seed is not None else int(cast(int, np.random.SeedSequence().entropy) % 2**62)
         self._sample_rng = np.random.default_rng([seed, _SAMPLE_STREAM])
         self._latent_state = None
