@@ -36,6 +36,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from mbpo_benchmark import diagnose_runs, first_at, machine, run_jobs  # the same results format as the MBPO-vs-SAC benchmark
@@ -90,8 +91,56 @@ def random_return(env_id: str, episodes: int = 20) -> float:
     return float(np.mean(total))
 
 
+class EpisodeEnds:
+    """A Gymnasium wrapper that records how each episode ended: length, terminated (not truncated) and the final
+    observation (``--episode-ends``). It changes nothing the agent or the env's RNG sees."""
+
+    @staticmethod
+    def wrap(env: Any) -> Any:
+        import gymnasium as gym
+
+        class _Recorder(gym.Wrapper):
+            def __init__(self, inner: Any) -> None:
+                super().__init__(inner)
+                self.ends: list[dict] = []
+                self.length = 0
+
+            def reset(self, **kwargs: Any) -> Any:
+                self.length = 0
+                return self.env.reset(**kwargs)
+
+            def step(self, action: Any) -> Any:
+                obs, reward, terminated, truncated, info = self.env.step(action)
+                self.length += 1
+                if terminated or truncated:
+                    self.ends.append(dict(length=self.length, terminated=bool(terminated),
+                                          final_obs=[round(float(x), 4) for x in np.ravel(obs)]))
+                return obs, reward, terminated, truncated, info
+
+        return _Recorder(env)
+
+
+#: InvertedPendulum-v5's cart slides on a rail of +-1 (its slider joint's range): |x| >= RAIL ends at the stop
+RAIL = 0.95
+
+
+def rail_terminations(ends: list[dict], first_at_level: int | None) -> dict:
+    """How InvertedPendulum-v5's terminated episodes (``--episode-ends``) ended: the number with the cart at its rail
+    (``|obs[0]| >= RAIL``) among all terminated ones, for the evaluation (deterministic) and the policy's own
+    (stochastic) episodes, over the whole run and from the first evaluation at the level on."""
+    out: dict = {}
+    for kind in ("deterministic", "stochastic"):
+        for span, records in (("all", ends), ("after_level", [x for x in ends if first_at_level is not None
+                                                              and x["timesteps"] >= first_at_level])):
+            terminated = [ep for x in records for ep in x[kind] if ep["terminated"]]
+            episodes = sum(len(x[kind]) for x in records)
+            at_rail = sum(abs(ep["final_obs"][0]) >= RAIL for ep in terminated)
+            out[f"{kind}_{span}"] = dict(episodes=episodes, terminated=len(terminated), at_rail=int(at_rail))
+    return out
+
+
 def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overrides: dict, steps: int,
-            diagnostics: bool = False) -> None:
+            diagnostics: bool = False, episode_ends: bool = False) -> None:
     import gymnasium as gym
     import torch as th
     from stable_baselines3 import SAC
@@ -110,15 +159,19 @@ def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overr
                     "model_fit_kwargs": model.model_fit_kwargs, "rollout_schedule": model.rollout_schedule,
                     "overrides": overrides}
     else:
-        kwargs = dict(SAC_KWARGS[env_id])
+        kwargs = {**SAC_KWARGS[env_id], **overrides}
         model = SAC("MlpPolicy", env_id, seed=seed, **kwargs)
         settings = kwargs
     callback = None
     if diagnostics:  # the SB3 logger's rows (diagnostics/*, model/*, train/*) in <run>/progress.csv
         model.set_logger(configure(str(out.with_suffix("")), ["csv"]))
         callback = DiagnosticsCallback(diagnostics_freq=eval_every, seed=seed)
-    eval_env = gym.make(env_id)
+    eval_env = EpisodeEnds.wrap(gym.make(env_id)) if episode_ends else gym.make(env_id)
     eval_env.reset(seed=10_000 + seed)
+    if episode_ends:  # the stochastic policy's own episodes, on their own env
+        policy_env = EpisodeEnds.wrap(gym.make(env_id))
+        policy_env.reset(seed=30_000 + seed)
+    ends: list[dict] = []
     curve, cpu, episodes = [], [], []
     start, cpu_start = time.perf_counter(), time.process_time()
     while model.num_timesteps < steps:
@@ -126,6 +179,14 @@ def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overr
         returns, lengths = evaluate_policy(model, eval_env, n_eval_episodes=10, deterministic=True, warn=False,
                                            return_episode_rewards=True)
         curve.append([model.num_timesteps, float(np.mean(returns)), float(np.std(returns))])
+        if episode_ends:
+            with th.random.fork_rng():  # sampling the policy's actions leaves the run's RNG as it was
+                th.manual_seed(model.num_timesteps)
+                evaluate_policy(model, policy_env, n_eval_episodes=3, deterministic=False, warn=False)
+            ends.append(dict(timesteps=model.num_timesteps, deterministic=eval_env.ends[-10:],
+                             stochastic=policy_env.ends[-3:]))
+            out.with_suffix("").mkdir(parents=True, exist_ok=True)
+            (out.with_suffix("") / "episode_ends.json").write_text(json.dumps(ends))
         if diagnostics:  # rl-zoo3's evaluations.npz next to progress.csv: `sb3-mbrl plot diagnose <run>` draws both
             episodes.append((returns, lengths))
             np.savez(out.with_suffix("") / "evaluations.npz", timesteps=np.array([c[0] for c in curve]),
@@ -189,6 +250,9 @@ def report(tag: str, command: str, baseline_tag: str | None = None) -> None:
                     e["first_at_target"] = first_t
                     e["min_after_target"] = min(after_t) if after_t else None
                     e["target_met"] = bool(first_t is not None and first_t <= by and min(after_t) >= floor)
+                ends_file = folder / env_id / f"{algo}_seed{r['seed']}" / "episode_ends.json"
+                if env_id == "InvertedPendulum-v5" and ends_file.is_file():
+                    e["episode_ends"] = rail_terminations(json.loads(ends_file.read_text()), e.get("first_at_level"))
                 per_seed[r["seed"]] = e
                 c = np.array(curve)
                 ax.plot(c[:, 0], c[:, 1], color=color, alpha=0.35, lw=1)
@@ -249,6 +313,11 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=500)
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--override", default="{}", help="JSON dict of MBPO keyword overrides (an ablation)")
+    parser.add_argument("--sac-override", default="{}", help="JSON dict of SAC keyword overrides (an ablation of SAC)")
+    parser.add_argument("--episode-ends", action="store_true",
+                        help="record how each evaluation episode ends, and 3 episodes of the stochastic policy, in "
+                             "<results>/<algo>_seed<k>/episode_ends.json; --report then counts, on "
+                             "InvertedPendulum-v5, the terminations with the cart at its rail")
     parser.add_argument("--tag", default="defaults")
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--baseline-tag", default=None,
@@ -278,8 +347,9 @@ def main() -> None:
         folder = RESULTS / "mbpo_defaults" / args.tag / env_id
         folder.mkdir(parents=True, exist_ok=True)
         steps = budgets[env_id] * (SAC_FACTOR if algo == "sac" else 1)
-        run_one(env_id, algo, seed, args.eval_every, folder / f"{algo}_seed{seed}.json", json.loads(args.override),
-                steps, args.diagnostics)
+        overrides = json.loads(args.sac_override if algo == "sac" else args.override)
+        run_one(env_id, algo, seed, args.eval_every, folder / f"{algo}_seed{seed}.json", overrides, steps,
+                args.diagnostics, args.episode_ends)
         return
     # the longest runs first, so that the last ones to finish are short
     jobs = sorted(((e, a, s) for s in args.seeds for e in args.envs for a in args.algos),
@@ -287,9 +357,10 @@ def main() -> None:
     commands = []
     for env_id, algo, seed in jobs:
         cmd = [sys.executable, __file__, "--eval-every", str(args.eval_every), "--override", args.override,
-               "--tag", args.tag, "--_run", env_id, algo, str(seed)]
+               "--sac-override", args.sac_override, "--tag", args.tag, "--_run", env_id, algo, str(seed)]
         cmd += ["--budget", *args.budget] if args.budget else []
         cmd += ["--diagnostics"] if args.diagnostics else []
+        cmd += ["--episode-ends"] if args.episode_ends else []
         commands.append(cmd)
     run_jobs(commands, args.jobs)
 
