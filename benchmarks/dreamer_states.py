@@ -184,10 +184,11 @@ def plot(results: list[dict[str, Any]], path: Path) -> None:
     fig, axes = plt.subplots(1, len(envs), figsize=(6 * len(envs), 4), squeeze=False)
     for ax, env_id in zip(axes[0], envs, strict=True):
         for r in (r for r in results if r["env_id"] == env_id):
-            ax.plot(r["timesteps"], r["eval_means"], marker="o", label=f"{r['algo']} seed {r['seed']}")
+            label = r.get("label", f"{r['algo']} seed {r['seed']}")  # merged ablations name their variant
+            ax.plot(r["timesteps"], r["eval_means"], marker="o", label=label)
         ax.axhline(TASKS[env_id]["target"], color="grey", linestyle="--", label="target")
         ax.set(title=env_id, xlabel="env steps", ylabel="mean return, 10 deterministic episodes")
-        ax.legend()
+        ax.legend(fontsize="small")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
