@@ -22,6 +22,10 @@ Usage::
     OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py --algos mbpo --envs InvertedPendulum-v5 Pendulum-v1 \
         --budget InvertedPendulum-v5=10000 Pendulum-v1=6000 --diagnostics --tag long
     python benchmarks/mbpo_defaults.py --report --tag long --baseline-tag v1
+    # how InvertedPendulum episodes end (the cart at its rail?), and an ablation of SAC's discount
+    OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py --algos sac --envs InvertedPendulum-v5 --episode-ends --tag ends
+    OMP_NUM_THREADS=1 python benchmarks/mbpo_defaults.py --algos sac --envs InvertedPendulum-v5 --episode-ends \
+        --sac-override '{"gamma": 0.999}' --tag ends-gamma0.999
 
 Each (task, algorithm, seed) is one process writing ``results/mbpo_defaults/<tag>/<env>/<algo>_seed<k>.json``;
 ``--report`` writes ``results/mbpo_defaults_<tag>.json`` and ``.png``.
