@@ -95,33 +95,30 @@ def random_return(env_id: str, episodes: int = 20) -> float:
     return float(np.mean(total))
 
 
-class EpisodeEnds:
-    """A Gymnasium wrapper that records how each episode ended: length, terminated (not truncated) and the final
-    observation (``--episode-ends``). It changes nothing the agent or the env's RNG sees."""
+def record_episode_ends(env: Any) -> Any:
+    """``env`` wrapped so that it records how each episode ended in its ``ends`` list: length, terminated (not
+    truncated) and the final observation (``--episode-ends``). It changes nothing the agent or the env's RNG sees."""
+    import gymnasium as gym
 
-    @staticmethod
-    def wrap(env: Any) -> Any:
-        import gymnasium as gym
+    class EpisodeEnds(gym.Wrapper):
+        def __init__(self, inner: Any) -> None:
+            super().__init__(inner)
+            self.ends: list[dict] = []
+            self.length = 0
 
-        class _Recorder(gym.Wrapper):
-            def __init__(self, inner: Any) -> None:
-                super().__init__(inner)
-                self.ends: list[dict] = []
-                self.length = 0
+        def reset(self, **kwargs: Any) -> Any:
+            self.length = 0
+            return self.env.reset(**kwargs)
 
-            def reset(self, **kwargs: Any) -> Any:
-                self.length = 0
-                return self.env.reset(**kwargs)
+        def step(self, action: Any) -> Any:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self.length += 1
+            if terminated or truncated:
+                self.ends.append(dict(length=self.length, terminated=bool(terminated),
+                                      final_obs=[round(float(x), 4) for x in np.ravel(obs)]))
+            return obs, reward, terminated, truncated, info
 
-            def step(self, action: Any) -> Any:
-                obs, reward, terminated, truncated, info = self.env.step(action)
-                self.length += 1
-                if terminated or truncated:
-                    self.ends.append(dict(length=self.length, terminated=bool(terminated),
-                                          final_obs=[round(float(x), 4) for x in np.ravel(obs)]))
-                return obs, reward, terminated, truncated, info
-
-        return _Recorder(env)
+    return EpisodeEnds(env)
 
 
 #: InvertedPendulum-v5's cart slides on a rail of +-1 (its slider joint's range): |x| >= RAIL ends at the stop
@@ -170,10 +167,10 @@ def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overr
     if diagnostics:  # the SB3 logger's rows (diagnostics/*, model/*, train/*) in <run>/progress.csv
         model.set_logger(configure(str(out.with_suffix("")), ["csv"]))
         callback = DiagnosticsCallback(diagnostics_freq=eval_every, seed=seed)
-    eval_env = EpisodeEnds.wrap(gym.make(env_id)) if episode_ends else gym.make(env_id)
+    eval_env = record_episode_ends(gym.make(env_id)) if episode_ends else gym.make(env_id)
     eval_env.reset(seed=10_000 + seed)
     if episode_ends:  # the stochastic policy's own episodes, on their own env
-        policy_env = EpisodeEnds.wrap(gym.make(env_id))
+        policy_env = record_episode_ends(gym.make(env_id))
         policy_env.reset(seed=30_000 + seed)
     ends: list[dict] = []
     curve, cpu, episodes = [], [], []
