@@ -7,9 +7,11 @@ Gymnasium's reward threshold, -100 / -110), and ``--sticky-actions P`` makes the
 Methods (all with the rl-zoo's DQN hyperparameters for the task, read from rl_zoo3's dqn.yml):
 
 - ``dqn``: SB3 DQN exactly as in the zoo (``gradient_steps=128`` per ``train_freq=256`` env steps);
-- ``dyna_dqn``: :class:`sb3_mbrl.DynaDQN` with its defaults, i.e. the zoo's DQN settings except its own
-  ``train_freq``/``gradient_steps`` (default 256 per 256 env steps: the zoo's 128 plus as many planning updates)
-  and the model (DynaDQN's defaults unless ``--dyna-kwargs`` overrides them);
+- ``dyna_dqn``: :class:`sb3_mbrl.DynaDQN` with the zoo's DQN settings except its own ``train_freq``/``gradient_steps``
+  (default 256 per 256 env steps: the zoo's 128 plus as many planning updates) and the model (DynaDQN's defaults
+  unless ``--dyna-kwargs`` overrides them). The learning rate is the zoo's constant one, as in the committed results;
+  DynaDQN's own default anneals it linearly to 0, which ``--dyna-kwargs '{"learning_rate": "lin_2.3e-3"}'`` runs
+  (the ``dqn_matched`` baselines then get the same schedule);
 - ``dqn_matched``: SB3 DQN with exactly DynaDQN's DQN settings (same ``train_freq``, ``gradient_steps`` and batch
   size, hence the same number of gradient updates on batches of the same size) and no model: the "same number of
   gradient updates" comparison, which isolates what the imagined data brings;

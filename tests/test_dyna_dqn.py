@@ -321,10 +321,25 @@ def test_bad_arguments_raise():
         DynaDQN("MlpPolicy", "CartPole-v1", real_ratio=1.5)
 
 
+def test_default_learning_rate_anneals_to_zero_and_is_saved(tmp_path):
+    """The default step size is 2.3e-3 annealed linearly to 0 over learn()'s steps (constant: solved runs fall back)."""
+    agent = tiny()
+    assert agent.lr_schedule(1.0) == pytest.approx(2.3e-3) and agent.lr_schedule(0.5) == pytest.approx(1.15e-3)
+    agent.learn(400)
+    # the optimiser follows it: DQN sets the rate from the progress left at its last update
+    lr = agent.policy.optimizer.param_groups[0]["lr"]
+    assert 0.0 <= lr < 2.3e-3 * 0.5
+    agent.save(tmp_path / "agent.zip")
+    loaded = DynaDQN.load(tmp_path / "agent.zip", env=gym.make("CartPole-v1"), device="cpu")
+    assert loaded.lr_schedule(0.25) == pytest.approx(0.575e-3)
+    assert DynaDQN("MlpPolicy", "CartPole-v1", learning_rate=1e-3).lr_schedule(0.1) == pytest.approx(1e-3)
+
+
 # A short CartPole budget that DynaDQN solves to >= 150, with its default 5-step rollouts and 5-step imagined
 # returns: the best of the evaluations every 1,500 steps reached >= 150 within 9,000 steps for seeds 0, 1 and 3
 # (174 at 3,000 steps for seed 0; 500 by 9,000 for all three); seed 2 peaked at 147.
 LEARN = dict(
+    learning_rate=2.3e-3,  # constant, as measured here (the default anneals over each learn() call; these learn in pieces)
     learning_starts=500,
     train_freq=100,
     gradient_steps=100,
