@@ -57,10 +57,10 @@ class DynaDQN(ModelBasedMixin, DQN):
     CartPole-v1 DQN (``learning_rate=2.3e-3``, ``batch_size=64``, ``buffer_size=100_000``, ``learning_starts=1000``,
     ``target_update_interval=10``, ``train_freq=256``, ``exploration_fraction=0.16``, ``exploration_final_eps=0.04``,
     ``net_arch=[256, 256]``) except ``gradient_steps=256``: the zoo's 128 updates plus as many planning updates, so
-    that with ``real_ratio=0.5`` each rollout replays as many real rows as the zoo's DQN; and the learning rate is
-    annealed linearly to 0. The model part is small
-    (5 members / 3 elites of two hidden layers of 64), refitted every 1,000 env steps for at most 1,000 gradient
-    steps (early stopping otherwise), 20 rollouts of 5 steps per env step whose rows carry 5-step returns (on
+    that with ``real_ratio=0.5`` each rollout replays as many real rows as the zoo's DQN, and the learning rate is
+    annealed linearly to 0. The model part is small (5 members / 3 elites of two hidden layers of 64), refitted
+    every 1,000 env steps for at most 1,000 gradient steps (early stopping otherwise), 20 rollouts of 5 steps per
+    env step whose rows carry 5-step returns (on
     CartPole-v1 this is what makes the imagined data worth more than the same number of real-data updates: one-step
     rows did not, see ``benchmarks/README.md``; one-step rollouts where the termination has to be learned), one epoch
     (1,000 env steps) of imagined data kept, and, where the termination is learned, a head whose terminal rows weigh
@@ -217,48 +217,21 @@ class DynaDQN(ModelBasedMixin, DQN):
             replay_buffer_class, replay_buffer_kwargs, n_steps, real_ratio, gamma
         )
         super().__init__(
-            policy,
-            env,
-            learning_rate=learning_rate,
-            buffer_size=buffer_size,
-            learning_starts=learning_starts,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            train_freq=train_freq,
-            gradient_steps=gradient_steps,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            n_steps=n_steps,
-            target_update_interval=target_update_interval,
-            exploration_fraction=exploration_fraction,
-            exploration_initial_eps=exploration_initial_eps,
-            exploration_final_eps=exploration_final_eps,
-            max_grad_norm=max_grad_norm,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
-            verbose=verbose,
-            seed=seed,
-            device=device,
-            _init_setup_model=False,
+            policy, env, learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,
+            batch_size=batch_size, tau=tau, gamma=gamma, train_freq=train_freq, gradient_steps=gradient_steps,
+            replay_buffer_class=replay_buffer_class, replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage, n_steps=n_steps,
+            target_update_interval=target_update_interval, exploration_fraction=exploration_fraction,
+            exploration_initial_eps=exploration_initial_eps, exploration_final_eps=exploration_final_eps,
+            max_grad_norm=max_grad_norm, stats_window_size=stats_window_size, tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device, _init_setup_model=False,
         )
         self._init_model_based(
-            model_kwargs=model_kwargs,
-            model_fit_kwargs=model_fit_kwargs,
-            model_train_freq=model_train_freq,
-            rollouts_per_step=rollouts_per_step,
-            rollout_schedule=rollout_schedule,
-            epoch_length=epoch_length,
-            model_retain_epochs=model_retain_epochs,
-            real_ratio=real_ratio,
-            rollout_batch_size=rollout_batch_size,
-            termination_fn=termination_fn,
-            reward_fn=reward_fn,
-            learn_termination=learn_termination,
-            imagined_n_steps=imagined_n_steps,
-            model_defaults=self.MODEL_DEFAULTS,
+            model_kwargs=model_kwargs, model_fit_kwargs=model_fit_kwargs, model_train_freq=model_train_freq,
+            rollouts_per_step=rollouts_per_step, rollout_schedule=rollout_schedule, epoch_length=epoch_length,
+            model_retain_epochs=model_retain_epochs, real_ratio=real_ratio, rollout_batch_size=rollout_batch_size,
+            termination_fn=termination_fn, reward_fn=reward_fn, learn_termination=learn_termination,
+            imagined_n_steps=imagined_n_steps, model_defaults=self.MODEL_DEFAULTS,
             model_fit_defaults=self.MODEL_FIT_DEFAULTS,
         )
         if imagined_first_action not in ("policy", "uniform"):
