@@ -452,7 +452,7 @@ def test_robotics_entry_runs_from_yaml(env_id, tmp_path):
     assert len(model.observation_space.shape) == 1  # the Dict observation was flattened by the YAML's env_wrapper
 
 
-@pytest.mark.parametrize("env_id", ["GoalPointReach-v0", "FetchReach-v4"])
+@pytest.mark.parametrize("env_id", ["GoalPointReach-v0", "FetchReach-v4", "FetchPush-v4"])
 def test_goal_entry_runs_from_yaml(env_id, tmp_path):
     """The goal-env entries (MultiInputPolicy: MBPO + HER on the Dict observations) train and replay from the CLI."""
     from sb3_mbrl.common.goal import GoalModelAugmentedReplayBuffer

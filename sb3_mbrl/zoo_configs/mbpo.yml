@@ -164,6 +164,31 @@ FetchReach-v4:
   real_ratio: 0.5
   replay_buffer_kwargs: {n_sampled_goal: 4, goal_selection_strategy: future}
 
+# FetchPush: NOT benchmarked, a starting point only. rl-zoo3's her.yml agent settings for FetchPush (gamma 0.95,
+# lr 1e-3, tau 0.05, batch 2048, 3 x 512 networks, one update per env step, HER with 4 "future" goals; its
+# TimeFeatureWrapper left out, since the model would have to predict the time feature) with the FetchReach entry's
+# model and imagination. Issue 20's FetchPush comparison at 50,000 steps was not run: one update of these networks
+# costs 0.64 CPU-s on one core here (the zoo's TQC baseline alone would take about 9 CPU-hours per seed).
+FetchPush-v4:
+  n_timesteps: !!float 1e6
+  policy: 'MultiInputPolicy'
+  replay_buffer_class: HerReplayBuffer
+  monitor_kwargs: "dict(info_keywords=('is_success',))"
+  gamma: 0.95
+  learning_rate: !!float 1e-3
+  tau: 0.05
+  learning_starts: 1000
+  batch_size: 2048
+  gradient_steps: 1
+  buffer_size: 1000000
+  policy_kwargs: "dict(net_arch=[512, 512, 512])"
+  model_kwargs: {n_members: 7, n_elites: 5, hidden_sizes: [200, 200, 200, 200]}
+  model_train_freq: 250
+  rollouts_per_step: 100
+  rollout_schedule: [1, 1, 1, 1]
+  real_ratio: 0.5
+  replay_buffer_kwargs: {n_sampled_goal: 4, goal_selection_strategy: future}
+
 # sb3-mbrl's cheap sparse-reward goal task (sb3_mbrl.common.envs.GoalPointReachEnv), with the settings of
 # tests/test_mbpo_her.py's learning check: its reachable variant (20 steps of 0.2, success within 0.15; reached
 # goals in >= 50 % of the episodes after 1,000 env steps, a random policy in <= 10 %).
