@@ -115,6 +115,38 @@ def open_loop_rmse(model, episodes: list[dict[str, np.ndarray]], starts_from: li
     return (np.sqrt(squared / counts[:, None]) / std).mean(axis=1)
 
 
+def true_dynamics_rmse(episodes: list[dict[str, np.ndarray]], starts_from: list[np.ndarray], horizon: int) -> np.ndarray:
+    """The noise floor: ``open_loop_rmse`` of Pendulum-v1's own equations (g = 10, m = l = 1, dt = 0.05, torque 2 x
+    action) rolled from ``starts_from``. From a noisy observation even the true dynamics err, since the start's noise is
+    propagated; no model of the current observation alone can remove that part."""
+    squared, counts = np.zeros((horizon, 3)), np.zeros(horizon)
+    for episode, start_states in zip(episodes, starts_from, strict=True):
+        n = len(episode["actions"])
+        theta = np.arctan2(start_states[:n, 1], start_states[:n, 0]).astype(np.float64)
+        theta_dot = start_states[:n, 2].astype(np.float64)
+        for h in range(horizon):
+            idx = np.arange(n) + h  # the action of step h of the rollout started at each index
+            valid = idx < n
+            torque = np.clip(2.0 * episode["actions"][np.minimum(idx, n - 1), 0], -2.0, 2.0)
+            theta_dot = np.clip(theta_dot + (3 * 10.0 / 2 * np.sin(theta) + 3.0 * torque) * 0.05, -8.0, 8.0)
+            theta = theta + theta_dot * 0.05
+            pred = np.stack([np.cos(theta), np.sin(theta), theta_dot], axis=1)
+            err = (pred - episode["states"][np.minimum(idx + 1, n)]) ** 2
+            squared[h] += err[valid].sum(axis=0)
+            counts[h] += valid.sum()
+    std = np.concatenate([e["states"] for e in episodes]).std(axis=0)
+    return (np.sqrt(squared / counts[:, None]) / std).mean(axis=1)
+
+
+def noise_floor(noise: float, test_episodes: int, horizon: int) -> dict:
+    """The true dynamics' open-loop error from the benchmark's noisy held-out observations (and, as a check of the
+    equations, from the clean states: about 0), and each setting's error above it."""
+    test = collect(test_episodes, seed=10_000)
+    noisy = true_dynamics_rmse(test, observe(test, noise, seed=20_000), horizon)
+    clean = true_dynamics_rmse(test, [e["states"] for e in test], horizon)
+    return {"rmse_from_noisy_observation": noisy.tolist(), "rmse_from_clean_state": clean.tolist()}
+
+
 def fit_one(data: dict[str, np.ndarray], multi_step: int, discount: float, seed: int, args: argparse.Namespace):
     import gymnasium as gym
     import torch as th
@@ -167,6 +199,27 @@ def summarise(results: dict, baseline: str) -> tuple[dict, dict]:
     return summary, goals
 
 
+def add_noise_floor(report: dict, args: argparse.Namespace) -> None:
+    """``report["noise_floor"]``: the true dynamics' error from the noisy observations at each horizon, and per
+    setting of the noisy condition the mean error above that floor and its change against the one-step model's."""
+    noisy = [c for c in report["conditions"] if c != "no noise"]
+    if not noisy:
+        return
+    sigma = float(noisy[0].rsplit(" ", 1)[-1])
+    floor = noise_floor(sigma, args.test_episodes, report["horizon"])
+    by_setting = report["results"][noisy[0]]
+    baseline = report["settings"][0]["name"]
+    base_excess = np.mean([r["rmse"] for r in by_setting[baseline].values()], axis=0) - floor["rmse_from_noisy_observation"]
+    floor["excess_over_floor"] = {}
+    for name, runs in by_setting.items():
+        excess = np.mean([r["rmse"] for r in runs.values()], axis=0) - floor["rmse_from_noisy_observation"]
+        floor["excess_over_floor"][name] = {f"h{h}": float(excess[h - 1]) for h in HORIZONS} | {
+            f"h{h}_change_vs_one_step": float(excess[h - 1] / base_excess[h - 1] - 1) for h in HORIZONS}
+    floor["note"] = ("the true Pendulum equations rolled from the same noisy observations: the error a model of the "
+                     "current observation cannot go below; excess: a setting's mean rmse minus it")
+    report["noise_floor"] = floor
+
+
 def plot(report: dict, path: Path) -> None:
     import matplotlib
 
@@ -187,6 +240,9 @@ def plot(report: dict, path: Path) -> None:
                 clean_start = np.array([r["rmse_clean_start"] for r in runs.values()]).mean(axis=0)
                 ax.plot(h, clean_start, color=color, linewidth=1.5, linestyle="--",
                         label=f"{name}, from the clean state")
+        if condition != "no noise" and "noise_floor" in report:
+            ax.plot(h, report["noise_floor"]["rmse_from_noisy_observation"], color="black", linewidth=1.5,
+                    linestyle=":", label="true dynamics from the noisy observation (floor)")
         ax.set_yscale("log")
         ax.set_xlabel("open-loop horizon (steps)")
         ax.set_ylabel("RMSE / state std (vs clean states)")
@@ -222,6 +278,7 @@ def main() -> None:
         path = args.out / f"{args.name}.json"
         report = json.loads(path.read_text())
         report["summary"], report["goals"] = summarise(report["results"], report["settings"][0]["name"])
+        add_noise_floor(report, args)
         report["report_command"] = "python benchmarks/model_multistep.py " + " ".join(sys.argv[1:])
         path.write_text(json.dumps(report, indent=2))
         plot(report, args.out / f"{args.name}.png")
@@ -282,6 +339,7 @@ def main() -> None:
         "Markov model can remove)",
         "not_run": "the PETS swing-up and MBPO Pendulum effect runs of the issue",
     }
+    add_noise_floor(report, args)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{args.name}.json").write_text(json.dumps(report, indent=2))
     plot(report, args.out / f"{args.name}.png")
