@@ -171,7 +171,10 @@ def report(tag: str, command: str, mbpo_from: str | None) -> None:
         ax.set_ylabel("mean eval return (10 episodes, deterministic)")
         ax.legend(fontsize=8)
         summary["tasks"][env_id] = entry
-    fig.suptitle(f"SVG vs MBPO, class defaults [{tag}]")
+    overrides = {e["algos"]["svg"]["settings"].get("overrides", "{}") for e in summary["tasks"].values()
+                 if "svg" in e["algos"]}
+    label = "class defaults" if overrides <= {"{}"} else "SVG with " + ", ".join(sorted(overrides))
+    fig.suptitle(f"SVG vs MBPO ({label}) [{tag}]", fontsize=10)
     fig.tight_layout()
     fig.savefig(RESULTS / f"svg_vs_mbpo_{tag}.png", dpi=90)
     (RESULTS / f"svg_vs_mbpo_{tag}.json").write_text(json.dumps(summary, indent=1))
@@ -190,6 +193,8 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=500)
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--override", default="{}", help="JSON dict of keyword overrides of SVG (a pilot)")
+    parser.add_argument("--mbpo-override", default="{}",
+                        help="JSON dict of keyword overrides of MBPO (a reference, e.g. SVG's updates per step)")
     parser.add_argument("--tag", default="defaults")
     parser.add_argument("--report", action="store_true")
     parser.add_argument("--mbpo-from", default=None,
@@ -205,12 +210,13 @@ def main() -> None:
         env_id, algo, seed = args._run[0], args._run[1], int(args._run[2])
         folder = RESULTS / "svg_vs_mbpo" / args.tag / env_id
         folder.mkdir(parents=True, exist_ok=True)
-        overrides = json.loads(args.override) if algo == "svg" else {}
+        overrides = json.loads(args.override if algo == "svg" else args.mbpo_override)
         run_one(env_id, algo, seed, args.eval_every, folder / f"{algo}_seed{seed}.json", overrides, TASKS[env_id])
         return
     jobs = [(e, a, s) for s in args.seeds for e in args.envs for a in args.algos]
     run_jobs([[sys.executable, __file__, "--eval-every", str(args.eval_every), "--override", args.override,
-               "--tag", args.tag, "--_run", env_id, algo, str(seed)] for env_id, algo, seed in jobs], args.jobs)
+               "--mbpo-override", args.mbpo_override, "--tag", args.tag, "--_run", env_id, algo, str(seed)]
+              for env_id, algo, seed in jobs], args.jobs)
 
 
 if __name__ == "__main__":

@@ -87,13 +87,59 @@ def test_reparameterized_step_matches_sample():
     assert action.grad is not None and th.isfinite(action.grad).all() and obs.grad is not None
 
 
+def test_value_lambda_weights_the_h_step_estimates():
+    """value_lambda < 1: the objective is (1 - lambda) sum_{h<H} lambda^h R_h + lambda^H R_H over one imagined path,
+    where R_h is the objective of horizon h alone (the same random draws for its first h steps); lambda = 0 is SAC's
+    actor objective R_0 = min Q(s_0, a_0) - alpha log pi(a_0 | s_0)."""
+    model = SVG("MlpPolicy", "Pendulum-v1", seed=0, horizon=3, **TINY)
+    model.learn(150)
+    obs = model.replay_buffer.sample(16).observations
+    ent_coef = model._ent_coef()
+
+    def objective(lam: float, horizon: int) -> th.Tensor:
+        model.value_lambda = lam
+        th.manual_seed(7)
+        with th.no_grad():
+            return model.value_gradient_objective(obs, ent_coef, horizon)[0]
+
+    estimates = [objective(1.0, h) for h in range(4)]  # R_0 .. R_3
+    assert not th.allclose(estimates[0], estimates[3])  # the model steps change the estimate
+    lam = 0.6
+    expected = sum((1 - lam) * lam**h * estimates[h] for h in range(3)) + lam**3 * estimates[3]
+    assert th.allclose(objective(lam, 3), expected, atol=1e-5)
+    th.manual_seed(7)
+    with th.no_grad():
+        action, log_prob = model.actor.action_log_prob(obs)
+        sac = th.min(th.cat(model.critic(obs, action), dim=1), dim=1).values - ent_coef * log_prob
+    assert th.allclose(objective(0.0, 3), sac, atol=1e-6) and th.allclose(estimates[0], sac, atol=1e-6)
+
+
+def test_termination_gradient_flows_through_the_learned_head():
+    """termination_gradient=True: the learned termination probability keeps its graph to the action (the actor can
+    learn to avoid terminating); without it, or with a known termination function, the flag carries no gradient."""
+    model = SVG("MlpPolicy", "Pendulum-v1", seed=0, learn_termination=True, termination_gradient=True, **TINY)
+    model.learn(150)
+    dm = model.dynamics_model
+    obs = th.as_tensor(model.replay_buffer.sample_real_obs(8), dtype=th.float32)
+    action = (th.rand(8, 1) * 2 - 1).requires_grad_()
+    with frozen_parameters(dm):
+        step = reparameterized_step(dm, obs, action, termination_gradient=True)
+        step.terminal.sum().backward()
+    assert action.grad is not None and float(action.grad.abs().sum()) > 0
+    assert not reparameterized_step(dm, obs, action).terminal.requires_grad
+    model.train(gradient_steps=2, batch_size=32)  # the actor's step with the graph through the head
+    assert model._svg_skipped_steps == 0 and all(th.isfinite(p).all() for p in model.actor.parameters())
+    with pytest.raises(ValueError, match="add learn_termination=True"):
+        SVG("MlpPolicy", "Pendulum-v1", termination_gradient=True, **TINY)
+
+
 def test_save_load_keeps_model_and_predictions(tmp_path):
-    model = SVG("MlpPolicy", "Pendulum-v1", seed=0, horizon=2, **TINY)
+    model = SVG("MlpPolicy", "Pendulum-v1", seed=0, horizon=2, value_lambda=0.5, **TINY)
     model.learn(200)
     path = tmp_path / "svg.zip"
     model.save(path)
     loaded = SVG.load(path, env=model.get_env())
-    assert loaded.horizon == 2 and loaded.max_grad_norm == model.max_grad_norm
+    assert loaded.horizon == 2 and loaded.max_grad_norm == model.max_grad_norm and loaded.value_lambda == 0.5
     assert loaded.model_based_state.n_fits == model.model_based_state.n_fits
     for name, a, b in (("dynamics_model", model.dynamics_model, loaded.dynamics_model),
                        ("policy", model.policy, loaded.policy)):
@@ -118,6 +164,8 @@ def test_save_load_keeps_model_and_predictions(tmp_path):
         (dict(horizon=True), "horizon must be an integer >= 1"),
         (dict(max_grad_norm=0.0), "max_grad_norm must be a number > 0"),
         (dict(max_grad_norm=-1), "max_grad_norm must be a number > 0"),
+        (dict(value_lambda=1.5), "value_lambda must be a number in"),
+        (dict(value_lambda=-0.1), "value_lambda must be a number in"),
         (dict(use_sde=True), "use_sde"),
         (dict(model_kwargs=dict(n_components=2, probabilistic=True)), "n_components"),
         (dict(real_ratio=0.0), "real_ratio"),

@@ -27,7 +27,7 @@ class DifferentiableStep(NamedTuple):
 
     next_obs: th.Tensor  # (batch, obs_dim)
     reward: th.Tensor  # (batch,)
-    terminal: th.Tensor  # (batch,) float in [0, 1], no gradient: 1 terminated (known fn), or the learned probability
+    terminal: th.Tensor  # (batch,) float in [0, 1]: 1 terminated (known fn), or the learned probability
 
 
 def check_reparameterizable(model: EnsembleDynamicsModel, owner: str) -> None:
@@ -47,6 +47,7 @@ def reparameterized_step(
     obs: th.Tensor,
     action: th.Tensor,
     generator: th.Generator | None = None,
+    termination_gradient: bool = False,
 ) -> DifferentiableStep:
     """
     Imagine one step for a batch of rows, keeping the graph from ``obs`` and ``action`` to the outputs.
@@ -56,12 +57,16 @@ def reparameterized_step(
     ``eps`` (the reparameterisation trick: the noise is an input, the gradient flows through mean and std). The
     reward is the model's ``reward_fn`` where it has one (differentiated too), else its learned reward. The terminal
     flag is the model's ``termination_fn`` (0/1), else with a learned head the classifier's probability (sigmoid of
-    the elites' mean logit), else 0; it carries no gradient: it masks the later terms of a return.
+    the elites' mean logit), else 0; it carries no gradient (it masks the later terms of a return), except the learned
+    probability with ``termination_gradient=True``.
 
     :param model: a fitted model with ``n_components == 1`` and Box actions (:func:`check_reparameterizable`)
     :param obs: ``(batch, obs_dim)`` raw observations
     :param action: ``(batch, act_dim)`` buffer-space actions (in [-1, 1] for SB3's off-policy agents)
     :param generator: torch generator for the member assignment and the noise (default: torch's global RNG)
+    :param termination_gradient: keep the graph of the learned termination probability (to ``obs`` and ``action``),
+        so that a return weighted by it is differentiated through the chance of terminating; a known termination
+        function's 0/1 flag has no gradient either way
     :return: :class:`DifferentiableStep`
     """
     x_norm = model.input_normalizer.normalize(model.make_inputs(obs, action))
@@ -79,6 +84,9 @@ def reparameterized_step(
         reward = model.reward_fn(obs_t, act_t, next_obs).reshape(-1).float()
     else:
         reward = pred[:, model.delta_dim]
+    if termination_gradient and model.termination_fn is None and model.learn_termination:
+        terminal = th.sigmoid(model.termination_logits(x_norm, next_obs, model.elite_idx).mean(dim=0))
+        return DifferentiableStep(next_obs, reward, terminal)
     with th.no_grad():
         if model.termination_fn is not None:
             terminal = model.termination_fn(obs_t, act_t, next_obs).reshape(-1).float()

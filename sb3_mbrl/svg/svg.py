@@ -49,7 +49,8 @@ class SVG(MBPO):
     steps ``s_{t+1} = s_t + mean_m + std_m * eps'`` of a random elite ``m`` per row
     (:func:`~sb3_mbrl.common.model_gradients.reparameterized_step`), the model's reward (or ``reward_fn``), and
     ``c_t`` the probability that the imagined path has not terminated before ``t`` (from the termination function or
-    the learned head; no gradient). ``H = 0`` is SAC's actor loss, which is used until the first model fit succeeds.
+    the learned head; no gradient unless ``termination_gradient``). ``H = 0`` is SAC's actor loss, which is used
+    until the first model fit succeeds.
     The gradient is guarded: a short ``horizon``, the actor's gradient norm clipped to ``max_grad_norm``, no
     gradient into the ensemble or the critics during the actor step (their parameters are frozen), and a step with
     a NaN/inf loss or gradient is skipped (``train/svg_skipped_steps``).
@@ -116,6 +117,15 @@ class SVG(MBPO):
         ``gamma^H Q(s_H, a_H)`` (>= 1; longer paths make the gradient's variance and the model's compounding error
         grow, and cost one model and actor pass per step)
     :param max_grad_norm: clip the actor's gradient to this L2 norm before each step (> 0; ``math.inf``: no clipping)
+    :param value_lambda: lambda in [0, 1] of the actor's objective as a lambda-weighted mean of the h-step estimates
+        ``R_h`` (h imagined rewards, then the critic at ``s_h``) for h = 0..H: ``(1 - lambda) sum_{h<H} lambda^h R_h +
+        lambda^H R_H`` (the weighting of TD(lambda) and of Dreamer's lambda-returns, over the horizon). 1: ``R_H`` only
+        (SVG(H) / MAAC); 0: ``R_0``, SAC's actor loss. Below 1 the critic is read at every imagined step, so the
+        actor also learns from paths that terminate inside the horizon (a known termination carries no gradient, and
+        ``R_H`` of such a path is a constant)
+    :param termination_gradient: differentiate the objective through the learned termination probability too (the
+        weights ``c_t``): the actor then learns to steer away from terminations inside the horizon. Needs the learned
+        head (``learn_termination=True``; a known termination function's 0/1 flag has no gradient)
     :param verbose: Verbosity level: 0 no output, 1 info messages (model fits), 2 debug messages
     :param seed: Seed for the pseudo random generators
     :param device: Device (cpu, cuda, ...) on which the code should be run.
@@ -124,6 +134,8 @@ class SVG(MBPO):
 
     horizon: int
     max_grad_norm: float
+    value_lambda: float
+    termination_gradient: bool
     _svg_skipped_steps: int
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": MlpPolicy,
@@ -171,6 +183,8 @@ class SVG(MBPO):
         imagined_n_steps: int = 1,
         horizon: int = 3,
         max_grad_norm: float = 10.0,
+        value_lambda: float = 1.0,
+        termination_gradient: bool = False,
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
@@ -180,6 +194,8 @@ class SVG(MBPO):
             raise ValueError(f"SVG: horizon must be an integer >= 1 (imagined steps of the actor's return), got {horizon!r}")
         if isinstance(max_grad_norm, bool) or not isinstance(max_grad_norm, numbers.Real) or not max_grad_norm > 0:
             raise ValueError(f"SVG: max_grad_norm must be a number > 0 (math.inf: no clipping), got {max_grad_norm!r}")
+        if isinstance(value_lambda, bool) or not isinstance(value_lambda, numbers.Real) or not 0.0 <= value_lambda <= 1.0:
+            raise ValueError(f"SVG: value_lambda must be a number in [0, 1] (1: the H-step return only), got {value_lambda!r}")
         if use_sde:
             raise ValueError("SVG does not support use_sde=True: each imagined step draws fresh reparameterised noise")
         if env is not None:
@@ -188,6 +204,8 @@ class SVG(MBPO):
             check_model_based_spaces(env.observation_space, env.action_space, "SVG", kind="continuous")
         self.horizon = int(horizon)
         self.max_grad_norm = float(max_grad_norm)
+        self.value_lambda = float(value_lambda)
+        self.termination_gradient = bool(termination_gradient)
         super().__init__(
             policy,
             env,
@@ -243,6 +261,11 @@ class SVG(MBPO):
     def _setup_model(self) -> None:
         super()._setup_model()
         check_reparameterizable(self.dynamics_model, "SVG")
+        if self.termination_gradient and not self.learn_termination:
+            raise ValueError(
+                "SVG: termination_gradient=True differentiates through the learned termination head, and this model "
+                "uses a termination function: add learn_termination=True (or remove termination_gradient)"
+            )
 
     def learn(
         self: SelfSVG,
@@ -275,7 +298,8 @@ class SVG(MBPO):
     ) -> tuple[th.Tensor, th.Tensor]:
         """
         The SVG(H) / MAAC objective of each start state, differentiable with respect to the actor's parameters (eq. 4
-        of https://arxiv.org/abs/2005.08068, with SAC's entropy bonus at every step).
+        of https://arxiv.org/abs/2005.08068, with SAC's entropy bonus at every step): the H-step estimate ``R_H``, or
+        with ``value_lambda < 1`` the lambda-weighted mean of ``R_0 .. R_H`` over the same imagined path.
 
         :param obs: ``(batch, obs_dim)`` start states ``s_0`` (raw observations)
         :param ent_coef: the entropy coefficient ``alpha`` (no gradient)
@@ -283,25 +307,33 @@ class SVG(MBPO):
         :return: the objective per row ``(batch,)`` and the log-probability of the first action ``(batch,)``
         """
         horizon = self.horizon if horizon is None else horizon
-        ret = th.zeros(obs.shape[0], device=obs.device)
+        ret = th.zeros(obs.shape[0], device=obs.device)  # the imagined return so far, G_h
         alive = th.ones_like(ret)  # probability that the imagined path has not terminated yet
+        objective = th.zeros_like(ret)
         discount = 1.0
         log_prob_0: th.Tensor | None = None
         state = obs
-        for _ in range(horizon):
+        lam = self.value_lambda if horizon > 0 else 0.0
+        horizon = horizon if lam > 0.0 else 0  # lambda = 0: R_0 alone, no imagined step needed
+        for h in range(horizon + 1):
             action, log_prob = self.actor.action_log_prob(state)
             log_prob_0 = log_prob if log_prob_0 is None else log_prob_0
-            step = reparameterized_step(self.dynamics_model, state, action)
+            # the weight of R_h = G_h + gamma^h c_h (min Q(s_h, a_h) - alpha log pi): (1 - lambda) lambda^h, lambda^H last
+            weight = lam**h if h == horizon else (1.0 - lam) * lam**h
+            if weight > 0.0:
+                q_values = th.cat(self.critic(state, action), dim=1)
+                value = th.min(q_values, dim=1).values - ent_coef * log_prob
+                objective = objective + weight * (ret + discount * alive * value)
+            if h == horizon:
+                break
+            step = reparameterized_step(self.dynamics_model, state, action,
+                                        termination_gradient=self.termination_gradient)
             ret = ret + discount * alive * (step.reward - ent_coef * log_prob)
             alive = alive * (1.0 - step.terminal)
             discount *= self.gamma
             state = step.next_obs
-        action, log_prob = self.actor.action_log_prob(state)
-        log_prob_0 = log_prob if log_prob_0 is None else log_prob_0
-        q_values = th.cat(self.critic(state, action), dim=1)
-        terminal_value = th.min(q_values, dim=1).values - ent_coef * log_prob
-        ret = ret + discount * alive * terminal_value
-        return ret, log_prob_0
+        assert log_prob_0 is not None
+        return objective, log_prob_0
 
     def _actor_step(self, obs: th.Tensor, ent_coef: th.Tensor, horizon: int) -> tuple[float, float, th.Tensor]:
         """One clipped gradient step of the actor on ``-mean(J)``; returns the loss, the gradient's norm before
