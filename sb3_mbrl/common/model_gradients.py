@@ -84,17 +84,14 @@ def reparameterized_step(
         reward = model.reward_fn(obs_t, act_t, next_obs).reshape(-1).float()
     else:
         reward = pred[:, model.delta_dim]
-    if termination_gradient and model.termination_fn is None and model.learn_termination:
-        terminal = th.sigmoid(model.termination_logits(x_norm, next_obs, model.elite_idx).mean(dim=0))
-        return DifferentiableStep(next_obs, reward, terminal)
-    with th.no_grad():
+    with th.set_grad_enabled(termination_gradient and th.is_grad_enabled()):  # a graph only on request
         if model.termination_fn is not None:
             terminal = model.termination_fn(obs_t, act_t, next_obs).reshape(-1).float()
         elif model.learn_termination:
             terminal = th.sigmoid(model.termination_logits(x_norm, next_obs, model.elite_idx).mean(dim=0))
         else:
             terminal = th.zeros_like(reward)
-    return DifferentiableStep(next_obs, reward, terminal.detach())
+    return DifferentiableStep(next_obs, reward, terminal if termination_gradient else terminal.detach())
 
 
 @contextmanager
