@@ -115,35 +115,25 @@ def open_loop_rmse(model, episodes: list[dict[str, np.ndarray]], starts_from: li
     return (np.sqrt(squared / counts[:, None]) / std).mean(axis=1)
 
 
-def true_dynamics_rmse(episodes: list[dict[str, np.ndarray]], starts_from: list[np.ndarray], horizon: int) -> np.ndarray:
-    """The noise floor: ``open_loop_rmse`` of Pendulum-v1's own equations (g = 10, m = l = 1, dt = 0.05, torque 2 x
-    action) rolled from ``starts_from``. From a noisy observation even the true dynamics err, since the start's noise is
-    propagated; no model of the current observation alone can remove that part."""
-    squared, counts = np.zeros((horizon, 3)), np.zeros(horizon)
-    for episode, start_states in zip(episodes, starts_from, strict=True):
-        n = len(episode["actions"])
-        theta = np.arctan2(start_states[:n, 1], start_states[:n, 0]).astype(np.float64)
-        theta_dot = start_states[:n, 2].astype(np.float64)
-        for h in range(horizon):
-            idx = np.arange(n) + h  # the action of step h of the rollout started at each index
-            valid = idx < n
-            torque = np.clip(2.0 * episode["actions"][np.minimum(idx, n - 1), 0], -2.0, 2.0)
-            theta_dot = np.clip(theta_dot + (3 * 10.0 / 2 * np.sin(theta) + 3.0 * torque) * 0.05, -8.0, 8.0)
-            theta = theta + theta_dot * 0.05
-            pred = np.stack([np.cos(theta), np.sin(theta), theta_dot], axis=1)
-            err = (pred - episode["states"][np.minimum(idx + 1, n)]) ** 2
-            squared[h] += err[valid].sum(axis=0)
-            counts[h] += valid.sum()
-    std = np.concatenate([e["states"] for e in episodes]).std(axis=0)
-    return (np.sqrt(squared / counts[:, None]) / std).mean(axis=1)
+class TruePendulum:
+    """Pendulum-v1's own step (``PendulumDynamics`` of ``benchmarks/pets_open_loop.py``, checked against the env there)
+    on this benchmark's actions in [-1, 1] (torque 2 x action): the model that ``open_loop_rmse`` rolls for the noise
+    floor. From a noisy observation even the true dynamics err, since the start's noise is propagated; no model of the
+    current observation alone can remove that part."""
+
+    def sample(self, obs: np.ndarray, action: np.ndarray, propagation: str = "mean"):
+        import torch as th
+        from pets_open_loop import PendulumDynamics
+
+        return PendulumDynamics().sample(th.as_tensor(obs, dtype=th.float64), 2.0 * th.as_tensor(action, dtype=th.float64))
 
 
 def noise_floor(noise: float, test_episodes: int, horizon: int) -> dict:
     """The true dynamics' open-loop error from the benchmark's noisy held-out observations (and, as a check of the
     equations, from the clean states: about 0), and each setting's error above it."""
     test = collect(test_episodes, seed=10_000)
-    noisy = true_dynamics_rmse(test, observe(test, noise, seed=20_000), horizon)
-    clean = true_dynamics_rmse(test, [e["states"] for e in test], horizon)
+    noisy = open_loop_rmse(TruePendulum(), test, observe(test, noise, seed=20_000), horizon)
+    clean = open_loop_rmse(TruePendulum(), test, [e["states"] for e in test], horizon)
     return {"rmse_from_noisy_observation": noisy.tolist(), "rmse_from_clean_state": clean.tolist()}
 
 
