@@ -154,8 +154,10 @@ def run_one(env_id: str, algo: str, seed: int, eval_every: int, out: Path, overr
     warnings.filterwarnings("ignore", message=r".*before learning_starts")  # the first evaluations come before it
     if algo == "mbpo":
         kwargs = {**user_kwargs(env_id), **overrides}
-        model = MBPO("MlpPolicy", env_id, seed=seed, **kwargs)
-        settings = {"learning_starts": model.learning_starts, "gradient_steps": model.gradient_steps,
+        policy = kwargs.pop("policy", "MlpPolicy")  # e.g. {"policy": "EnsembleCriticPolicy"} in --override
+        model = MBPO(policy, env_id, seed=seed, **kwargs)
+        settings = {"policy": policy, "gamma": model.gamma, "learning_starts": model.learning_starts,
+                    "gradient_steps": model.gradient_steps,
                     "real_ratio": model.real_ratio, "model_kwargs": model.model_kwargs,
                     "model_fit_kwargs": model.model_fit_kwargs, "rollout_schedule": model.rollout_schedule,
                     "overrides": overrides}

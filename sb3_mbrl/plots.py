@@ -286,6 +286,7 @@ DIAGNOSE_PANELS: list[tuple[str, str, list[tuple[str, str]], bool]] = [
     ("Q estimate vs Monte-Carlo return (real start states)", "return", [
         ("diagnostics/q_estimate", "Q (mean over critics)"), ("diagnostics/q_estimate_min", "Q (min over critics)"),
         ("diagnostics/mc_return", "MC return"), ("diagnostics/mc_return_soft", "MC return + entropy bonus (soft)"),
+        ("diagnostics/q_bound", "bound: largest reward at every step"),
     ], False),
     ("Model error on the policy's trajectories", "RMSE / state std", [
         ("diagnostics/model_one_step_error", "one-step"), ("diagnostics/model_k_step_error", "k-step open loop"),

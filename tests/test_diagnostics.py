@@ -212,15 +212,33 @@ def test_overestimation_detected_with_biased_critic():
     callback = DiagnosticsCallback(diagnostics_freq=10, n_episodes=3, env_fn=lambda: CountingEnv())
     agent.learn(12, callback=callback)
     before = callback.run_diagnostics()
+    # the value bound: the largest reward seen (5, the fifth step's) at every step, plus SAC's entropy bonus if positive
+    bonus = max(0.0, before["ent_coef"] * before["entropy"])
+    assert before["q_bound"] == pytest.approx((5.0 + bonus) / (1 - 0.9))
+    assert before["q_estimate"] < before["q_bound"]
     with th.no_grad():
         for q_net in agent.critic.q_networks:
             q_net[-1].bias += 100.0
-    after = callback.run_diagnostics()
+    with pytest.warns(UserWarning, match="the critic diverges"):
+        after = callback.run_diagnostics()
+    assert after["q_estimate"] > after["q_bound"]
     # same seed, same policy: the same episodes, so the MC return is unchanged and Q moved by exactly the bias
     assert after["mc_return"] == before["mc_return"]
     assert after["q_estimate"] - before["q_estimate"] == pytest.approx(100.0, abs=1e-3)
     assert after["overestimation"] == pytest.approx(before["overestimation"] + 100.0, abs=1e-3)
     assert after["overestimation"] > 50.0
+
+
+def test_no_divergence_warning_for_an_untrained_critic_on_negative_rewards():
+    import warnings
+
+    agent = tiny_sac("Pendulum-v1")  # rewards in [-16.3, 0]: the bound is negative, the untrained Q near 0
+    callback = DiagnosticsCallback(diagnostics_freq=10, n_episodes=1, max_episode_steps=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        agent.learn(12, callback=callback)
+    m = callback.last_metrics
+    assert m["q_bound"] < 0 and m["q_estimate"] > m["q_bound"]
 
 
 def test_td3_with_blocks_and_vec_normalize():

@@ -187,6 +187,7 @@ class DiagnosticsCallback(BaseCallback):
         self.diagnostics_env: VecEnv | None = None
         self._last_run_step: int | None = None
         self._fits_seen = 0
+        self._warned_bound = False
 
     # ------------------------------------------------------------------------------------------------ setup
 
@@ -294,6 +295,7 @@ class DiagnosticsCallback(BaseCallback):
                 metrics.update(self._model_metrics(trajectories))
                 metrics.update(self._training_metrics())
                 metrics.update(self._pool_metrics())
+                metrics.update(self._bound_metrics(metrics))
         finally:
             algo.policy.set_training_mode(was_training)
         metrics["time_s"] = time.perf_counter() - start
@@ -541,6 +543,36 @@ class DiagnosticsCallback(BaseCallback):
             current = algo.critic(data.observations, data.actions)
             return float(sum(F.mse_loss(q, target).item() for q in current))
         return None
+
+    def _bound_metrics(self, metrics: dict[str, float]) -> dict[str, float]:
+        """
+        ``q_bound``: the largest discounted return the rewards seen allow, ``(max real reward + SAC's mean entropy
+        bonus where positive) / (1 - gamma)``. A ``q_estimate`` above it is no return of any policy: the critic
+        diverges. Warned once per callback where Q is above both the bound and 0 (an untrained critic starts near 0,
+        above the bound of a task with negative rewards) by more than 5 % of the range of returns the rewards allow.
+        """
+        algo = self.model
+        buffer = getattr(algo, "replay_buffer", None)
+        gamma = float(algo.gamma)
+        if buffer is None or "q_estimate" not in metrics or not 0.0 <= gamma < 1.0:
+            return {}
+        n_rows = buffer.buffer_size if buffer.full else buffer.pos
+        if n_rows == 0:
+            return {}
+        bonus = max(0.0, metrics.get("ent_coef", 0.0) * metrics.get("entropy", 0.0))
+        rewards = buffer.rewards[:n_rows]
+        bound = (float(np.max(rewards)) + bonus) / (1.0 - gamma)
+        margin = 0.05 * (bound - float(np.min(rewards)) / (1.0 - gamma))
+        if metrics["q_estimate"] > max(bound, 0.0) + margin and not self._warned_bound:
+            self._warned_bound = True
+            warnings.warn(
+                f"DiagnosticsCallback: at step {algo.num_timesteps} the critic's Q(s0) = {metrics['q_estimate']:.4g} is "
+                f"above {bound:.4g}, the discounted return of the largest reward seen at every step: the critic "
+                "diverges. See the MBPO docs, 'Troubleshooting: my MBPO run collapsed' (LayerNorm in the critics, fewer "
+                "gradient steps per env step, a smaller learning rate).",
+                stacklevel=2,
+            )
+        return {"q_bound": bound}
 
     # ------------------------------------------------------------------------------------------------ 4. pool
 
