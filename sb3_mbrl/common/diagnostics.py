@@ -556,11 +556,10 @@ class DiagnosticsCallback(BaseCallback):
         gamma = float(algo.gamma)
         if buffer is None or "q_estimate" not in metrics or not 0.0 <= gamma < 1.0:
             return {}
-        n_rows = buffer.buffer_size if buffer.full else buffer.pos
-        if n_rows == 0:
+        if buffer.size() == 0:  # SB3's count of the filled rows (real rows only)
             return {}
         bonus = max(0.0, metrics.get("ent_coef", 0.0) * metrics.get("entropy", 0.0))
-        rewards = buffer.rewards[:n_rows]
+        rewards = buffer.rewards[: buffer.size()]
         bound = (float(np.max(rewards)) + bonus) / (1.0 - gamma)
         margin = 0.05 * (bound - float(np.min(rewards)) / (1.0 - gamma))
         if metrics["q_estimate"] > max(bound, 0.0) + margin and not self._warned_bound:
