@@ -554,9 +554,8 @@ class DiagnosticsCallback(BaseCallback):
         algo = self.model
         buffer = getattr(algo, "replay_buffer", None)
         gamma = float(algo.gamma)
-        if buffer is None or "q_estimate" not in metrics or not 0.0 <= gamma < 1.0:
-            return {}
-        if buffer.size() == 0:  # SB3's count of the filled rows (real rows only)
+        # buffer.size(): SB3's count of the filled (real) rows
+        if buffer is None or buffer.size() == 0 or "q_estimate" not in metrics or not 0.0 <= gamma < 1.0:
             return {}
         bonus = max(0.0, metrics.get("ent_coef", 0.0) * metrics.get("entropy", 0.0))
         rewards = buffer.rewards[: buffer.size()]
