@@ -368,3 +368,52 @@ def test_fit_signature_is_the_trainers():
     trainer = list(inspect.signature(fit_dynamics_model).parameters)
     assert fit[0] == "self" and trainer[0] == "model"
     assert fit[1:] == trainer[1:]  # same arguments in the same order: nothing hidden behind **kwargs
+
+
+def cliff_walking_one_hot(n: int = 3000, seed: int = 0):
+    """Random-action transitions of CliffWalking-v1 with one-hot states: deterministic, discontinuous moves (a step
+    into the cliff returns the agent to the start) and a rare large reward (-100 against -1)."""
+    env = gym.make("CliffWalking-v1")
+    env.action_space.seed(seed)
+    state, _ = env.reset(seed=seed)
+    rows = []
+    for i in range(n):
+        action = int(env.action_space.sample())
+        next_state, reward, terminated, truncated, _ = env.step(action)
+        rows.append((state, action, next_state, reward))
+        state = next_state
+        if terminated or truncated or i % 100 == 99:
+            state, _ = env.reset()
+    eye = np.eye(48, dtype=np.float32)
+    s, a, s2, r = (np.array(col) for col in zip(*rows, strict=True))
+    return eye[s], a, eye[s2], r.astype(np.float32)
+
+
+def test_beta_nll_fits_the_means_that_the_plain_nll_leaves_to_the_variance():
+    obs, act, next_obs, rew = cliff_walking_one_hot()
+    box = spaces.Box(0.0, 1.0, (48,), np.float32)
+    scores = {}
+    for beta in (0.0, 1.0):
+        th.manual_seed(0)
+        model = EnsembleDynamicsModel(box, spaces.Discrete(4), n_members=5, n_elites=3, hidden_sizes=(64, 64),
+                                      nll_beta=beta)
+        model.fit(obs, act, next_obs, rew, max_steps=1000, generator=th.Generator().manual_seed(0))
+        pred = model.sample(obs, act, propagation="mean", deterministic=True)
+        cliff = rew < -50
+        scores[beta] = (
+            float((pred.next_obs.numpy().argmax(1) == next_obs.argmax(1)).mean()),
+            float(pred.reward.numpy().reshape(-1)[cliff].mean()),
+        )
+    # the plain NLL explains the hard rows by their variance: under half the next states right, the -100 reward
+    # predicted as about -27; beta = 1 fits them (measured: 0.38 / -28 against 0.99 / -94)
+    assert scores[0.0][0] < 0.6 and scores[0.0][1] > -50, scores
+    assert scores[1.0][0] >= 0.95 and scores[1.0][1] < -85, scores
+
+
+def test_nll_beta_bad_input():
+    with pytest.raises(ValueError, match="nll_beta must be in"):
+        EnsembleDynamicsModel(BOX1, BOX1, nll_beta=2.0)
+    with pytest.raises(ValueError, match="needs probabilistic=True"):
+        EnsembleDynamicsModel(BOX1, BOX1, probabilistic=False, nll_beta=0.5)
+    with pytest.raises(ValueError, match="needs probabilistic=True and n_components=1"):
+        EnsembleDynamicsModel(BOX1, BOX1, n_components=3, nll_beta=0.5)

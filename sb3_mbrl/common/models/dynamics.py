@@ -135,6 +135,14 @@ class EnsembleDynamicsModel(nn.Module):
     :param max_logvar_init: initial soft upper bound of the log-variance (learned, PETS appendix A.1)
     :param min_logvar_init: initial soft lower bound of the log-variance (learned)
     :param logvar_bound_coef: coefficient of the bound regulariser ``sum(max_logvar) - sum(min_logvar)``
+    :param nll_beta: ``beta`` of the beta-NLL loss of the single Gaussian head (Seitzer et al. 2022, "On the Pitfalls
+        of Heteroscedastic Uncertainty Estimation with Probabilistic Neural Networks",
+        https://arxiv.org/abs/2203.09168): each target dimension's NLL term is weighted by its predicted variance to
+        the power ``beta``, held constant in the gradient. 0 (default) is the plain Gaussian NLL. The plain NLL lets
+        the network explain a hard row (a rare large reward, a discontinuous transition) by a large variance instead
+        of fitting its mean, so such rows stay badly fitted; ``beta=0.5`` (the paper's recommendation) keeps the
+        Gaussian head's variances but fits the means about as an MSE head would. Used only with ``probabilistic=True``
+        and ``n_components=1``
     :param learning_rate: Adam learning rate of the model's optimiser (``self.optimizer``)
     :param device: torch device (``"auto"`` picks CUDA when available)
     :param autocast_dtype: None (float32, default) or ``torch.bfloat16`` / ``torch.float16``: run the ensemble's
@@ -189,6 +197,7 @@ class EnsembleDynamicsModel(nn.Module):
         max_logvar_init: float = 0.5,
         min_logvar_init: float = -10.0,
         logvar_bound_coef: float = 0.01,
+        nll_beta: float = 0.0,
         learning_rate: float = 1e-3,
         device: th.device | str = "auto",
         autocast_dtype: th.dtype | None = None,
@@ -239,6 +248,14 @@ class EnsembleDynamicsModel(nn.Module):
         self.termination_fn = termination_fn
         self.reward_fn = reward_fn
         self.logvar_bound_coef = logvar_bound_coef
+        if not 0.0 <= nll_beta <= 1.0:
+            raise ValueError(f"nll_beta must be in [0, 1] (0: the plain Gaussian NLL, 1: means fitted as by MSE): {nll_beta}")
+        if nll_beta > 0 and (not probabilistic or n_components > 1):
+            raise ValueError(
+                "nll_beta weighs the single Gaussian head's NLL: it needs probabilistic=True and n_components=1 "
+                f"(got probabilistic={probabilistic}, n_components={n_components}); pass nll_beta=0"
+            )
+        self.nll_beta = float(nll_beta)
         if termination_pos_weight <= 0:
             raise ValueError(f"termination_pos_weight must be > 0, got {termination_pos_weight}")
         self.termination_pos_weight = float(termination_pos_weight)
@@ -595,7 +612,10 @@ class EnsembleDynamicsModel(nn.Module):
             mean, logvar = self(x_norm)
             if logvar is not None:  # the Gaussian head
                 inv_var = th.exp(-logvar)
-                per_member = (((mean - y_norm) ** 2) * inv_var + logvar).mean(dim=(1, 2))
+                elementwise = ((mean - y_norm) ** 2) * inv_var + logvar
+                if self.nll_beta > 0:  # beta-NLL: weight by var ** beta, without its gradient
+                    elementwise = elementwise * th.exp(self.nll_beta * logvar).detach()
+                per_member = elementwise.mean(dim=(1, 2))
             else:
                 per_member = ((mean - y_norm) ** 2).mean(dim=(1, 2))
         if self.learn_termination:
