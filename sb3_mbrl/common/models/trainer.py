@@ -193,7 +193,8 @@ def _open_loop_loss(
     error of its predicted target, where the state part of the target is the real state ``j + 1`` steps after the
     row minus the model's ``j``-step prediction (normalised like the one-step targets). A probabilistic head weighs
     each dimension by its predicted precision at that step, held fixed (no gradient), as the one-step NLL weighs the
-    mean's error; the MSE head weighs all by 1.
+    mean's error (with ``nll_beta``, times the variance to the power ``beta``, as beta-NLL weighs it); the MSE head
+    weighs all by 1.
     """
     obs_dim, in_obs, delta_dim = model.obs_dim, model.input_obs_dim, model.delta_dim
     t_mean, t_std = model.target_normalizer.mean[:delta_dim], model.target_normalizer.std[:delta_dim]
@@ -225,8 +226,8 @@ def _open_loop_loss(
         y_obs = (model.delta_of(pred_obs, next_train[safe]) - t_mean) / t_std
         y_j = th.cat([y_obs, y_train[safe, delta_dim:]], dim=-1)
         sq = (mean - y_j) ** 2
-        if logvar is not None:
-            sq = sq * th.exp(-logvar).detach()
+        if logvar is not None:  # the precision, times var ** beta with beta-NLL (nll_beta), held fixed
+            sq = sq * th.exp((model.nll_beta - 1.0) * logvar).detach()
         per_row = th.where(valid, sq.mean(dim=-1), 0.0)
         total = total + discount**j * per_row.sum() / batch
     return total
