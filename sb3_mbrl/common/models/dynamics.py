@@ -140,9 +140,10 @@ class EnsembleDynamicsModel(nn.Module):
         https://arxiv.org/abs/2203.09168): each target dimension's NLL term is weighted by its predicted variance to
         the power ``beta``, held constant in the gradient. 0 (default) is the plain Gaussian NLL. The plain NLL lets
         the network explain a hard row (a rare large reward, a discontinuous transition) by a large variance instead
-        of fitting its mean, so such rows stay badly fitted; ``beta=0.5`` (the paper's recommendation) keeps the
-        Gaussian head's variances but fits the means about as an MSE head would. Used only with ``probabilistic=True``
-        and ``n_components=1``
+        of fitting its mean, so such rows stay badly fitted. ``beta=1`` gives the mean the MSE head's gradient and
+        keeps the learned variances; the paper recommends ``beta=0.5``, a compromise (measured on one-hot
+        CliffWalking-v1 transitions: docs/api/models.rst). Used only with ``probabilistic=True`` and
+        ``n_components=1``
     :param learning_rate: Adam learning rate of the model's optimiser (``self.optimizer``)
     :param device: torch device (``"auto"`` picks CUDA when available)
     :param autocast_dtype: None (float32, default) or ``torch.bfloat16`` / ``torch.float16``: run the ensemble's
