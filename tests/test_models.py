@@ -22,8 +22,8 @@ def zero_reward(obs, action, next_obs):
     return th.zeros(obs.shape[0])
 
 
-def collect(env_id: str, n: int, seed: int = 0):
-    env = gym.make(env_id)
+def collect(env_id: str, n: int, seed: int = 0, **make_kwargs):
+    env = gym.make(env_id, **make_kwargs)
     env.action_space.seed(seed)
     obs, _ = env.reset(seed=seed)
     data = {k: [] for k in ("obs", "act", "next", "rew", "term")}
@@ -371,22 +371,12 @@ def test_fit_signature_is_the_trainers():
 
 
 def cliff_walking_one_hot(n: int = 3000, seed: int = 0):
-    """Random-action transitions of CliffWalking-v1 with one-hot states: deterministic, discontinuous moves (a step
-    into the cliff returns the agent to the start) and a rare large reward (-100 against -1)."""
-    env = gym.make("CliffWalking-v1")
-    env.action_space.seed(seed)
-    state, _ = env.reset(seed=seed)
-    rows = []
-    for i in range(n):
-        action = int(env.action_space.sample())
-        next_state, reward, terminated, truncated, _ = env.step(action)
-        rows.append((state, action, next_state, reward))
-        state = next_state
-        if terminated or truncated or i % 100 == 99:
-            state, _ = env.reset()
+    """Random-action transitions of CliffWalking-v1 (100-step episodes) with one-hot states: deterministic,
+    discontinuous moves (a step into the cliff returns the agent to the start) and a rare large reward (-100 against
+    -1)."""
+    _, d = collect("CliffWalking-v1", n, seed, max_episode_steps=100)
     eye = np.eye(48, dtype=np.float32)
-    s, a, s2, r = (np.array(col) for col in zip(*rows, strict=True))
-    return eye[s], a, eye[s2], r.astype(np.float32)
+    return eye[d["obs"].astype(int)], d["act"].astype(int), eye[d["next"].astype(int)], d["rew"]
 
 
 def test_beta_nll_fits_the_means_that_the_plain_nll_leaves_to_the_variance():
