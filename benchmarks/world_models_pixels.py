@@ -21,6 +21,8 @@ rewritten after every seed.
 Run::
 
     OMP_NUM_THREADS=1 python benchmarks/world_models_pixels.py                        # 3 seeds, the defaults
+    OMP_NUM_THREADS=1 python benchmarks/world_models_pixels.py --seeds 1 --out results/world_models_pixels_s1  # one seed
+    python benchmarks/world_models_pixels.py --merge results/world_models_pixels_s*.json --out results/world_models_pixels
     OMP_NUM_THREADS=1 python benchmarks/world_models_pixels.py --seeds 0 --random-steps 300 --vae-steps 5 \\
         --rnn-steps 5 --generations 2 --population 4 --rollouts 1 --eval-episodes 2 --z-dim 8 --hidden-dim 16 \\
         --cnn-channels 4 8 8 16 --out /tmp/world_models_smoke                         # smoke run, under a minute
@@ -102,6 +104,68 @@ class _Random:
         return np.array([self.action_space.sample() for _ in range(len(obs))]), None
 
 
+def diagnose(model: Any, env_id: str, size: int, seed: int, n_episodes: int = 30) -> dict[str, Any]:
+    """
+    What V's latent carries, on ``n_episodes`` fresh random-action episodes: the active units, the spread of the
+    posterior mean across frames against the posterior's std, the held-out R2 of a linear probe from the posterior
+    mean to the env's true state (where ``env.unwrapped.state`` exists, e.g. CartPole's ``(x, x_dot, theta,
+    theta_dot)``), and, for Discrete actions, the dream's return of each constant action against the real one.
+    """
+    env = make_pixel_env(env_id, size=size)
+    env.action_space.seed(seed + 200)
+    frames, states, const_real = [], [], {}
+    for episode in range(n_episodes):
+        obs, _ = env.reset(seed=seed + 200 + episode)
+        done = False
+        while not done:
+            frames.append(obs.copy())
+            state = getattr(env.unwrapped, "state", None)
+            if state is not None:
+                states.append(np.asarray(state, dtype=np.float64).copy())
+            obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            done = terminated or truncated
+    policy = model.policy
+    with th.no_grad():
+        obs_t = th.as_tensor(np.stack(frames)).reshape(len(frames), -1)
+        mu, log_std = policy.vae.encode(obs_t)
+        target = policy.vae.preprocess(obs_t)
+        decoded = policy.vae.decode(mu)
+    out: dict[str, Any] = dict(
+        frames=len(frames),
+        active_units=policy.vae.active_units(obs_t),
+        posterior_mean_spread=float(mu.std(0).mean()),
+        posterior_std=float(log_std.exp().mean()),
+        # V's reconstruction error (from the posterior mean) against that of the episodes' mean frame, and the share
+        # of decoded values saturated near white (a sigmoid output pushed past its range)
+        reconstruction_error=float(((decoded - target) ** 2).flatten(1).sum(-1).mean()),
+        mean_frame_error=float(((target - target.mean(0)) ** 2).flatten(1).sum(-1).mean()),
+        decoded_above_0_99=float((decoded > 0.99).float().mean()),
+    )
+    if len(states) == len(frames):
+        x, y = np.c_[mu.numpy(), np.ones(len(mu))], np.stack(states)
+        half = len(x) // 2
+        weights, *_ = np.linalg.lstsq(x[:half], y[:half], rcond=None)
+        resid = ((x[half:] @ weights - y[half:]) ** 2).sum(0)
+        out["probe_r2_of_state_from_posterior_mean"] = (1 - resid / ((y[half:] - y[half:].mean(0)) ** 2).sum(0)).tolist()
+    if hasattr(model.action_space, "n"):
+        n_params = policy.controller.n_params
+        for action in range(int(model.action_space.n)):
+            params = np.zeros(n_params)
+            params[n_params - model.action_space.n + action] = 1.0  # the bias of this action's output
+            const_real[action] = []
+            for episode in range(10):
+                env.reset(seed=seed + 300 + episode)
+                total, done = 0.0, False
+                while not done:
+                    _, reward, terminated, truncated, _ = env.step(action)
+                    total, done = total + float(reward), terminated or truncated
+                const_real[action].append(total)
+            out[f"constant_action_{action}"] = dict(
+                dream_return=float(model.dream_fitness(params[None])[0]), real_return=float(np.mean(const_real[action]))
+            )
+    return out
+
+
 def run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     th.manual_seed(seed)
     settings = settings_of(args)
@@ -125,6 +189,7 @@ def run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     dream_returns = evaluate(dream, args.env_id, args.size, seed, args.eval_episodes)
     real_returns = evaluate(real, args.env_id, args.size, seed, args.eval_episodes)
     random_returns = evaluate(_Random(dream.action_space), args.env_id, args.size, seed, args.eval_episodes)
+    diagnostics = diagnose(dream, args.env_id, args.size, seed)
     dream_mean, real_mean = float(np.mean(dream_returns)), float(np.mean(real_returns))
     ratio = dream_mean / real_mean if real_mean > 0 else None
     return dict(
@@ -148,6 +213,7 @@ def run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
         ),
         random=dict(eval_returns=random_returns, eval_mean=float(np.mean(random_returns))),
         dream_over_real=ratio,
+        diagnostics=diagnostics,
         target_ratio=TARGET_RATIO,
         target_met=ratio is not None and ratio >= TARGET_RATIO,
     )
@@ -180,6 +246,33 @@ def plot(report: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def merge(paths: list[Path], out: Path) -> None:
+    """Merge the runs of several result files (one process per seed) into ``out``'s JSON + PNG, keeping each
+    file's command, date and machine; the summary gives the dream / real ratio per seed."""
+    parts = [json.loads(Path(p).read_text()) for p in paths]
+    runs = sorted((r for part in parts for r in part["runs"]), key=lambda r: r["seed"])
+    ratios = [r["dream_over_real"] for r in runs]
+    report: dict[str, Any] = dict(
+        command=" ; ".join(part["command"] for part in parts),
+        sources=[dict(file=str(p), command=part["command"], date=part["date"], machine=part["machine"], args=part["args"])
+                 for p, part in zip(paths, parts, strict=True)],
+        runs=runs,
+        summary=dict(
+            seeds=[r["seed"] for r in runs],
+            dream_mean=[r["dream"]["eval_mean"] for r in runs],
+            real_mean=[r["real"]["eval_mean"] for r in runs],
+            random_mean=[r["random"]["eval_mean"] for r in runs],
+            dream_over_real=ratios,
+            target_ratio=TARGET_RATIO,
+            seeds_meeting_target=sum(bool(r["target_met"]) for r in runs),
+        ),
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(report, indent=1))
+    plot(report, out.with_suffix(".png"))
+    print(json.dumps(report["summary"], indent=1))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--env-id", default="CartPole-v1", help="a task that renders rgb_array frames")
@@ -202,11 +295,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--cnn-channels", nargs=4, type=int, default=[32, 64, 128, 256])
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=RESULTS / "world_models_pixels")
+    parser.add_argument("--diagnose", type=Path, default=None, metavar="ZIP",
+                        help="V / M diagnostics of a saved agent (with --env-id, --size, --seeds[0]) to --out's JSON; stop")
+    parser.add_argument("--merge", nargs="+", type=Path, default=None, metavar="JSON",
+                        help="merge the runs of these result files (e.g. one process per seed) into --out, then stop")
     args = parser.parse_args(argv)
     th.set_num_threads(1)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     command = "OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "unset") + " python " + " ".join(sys.argv)
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    if args.diagnose:
+        found = diagnose(WorldModels.load(args.diagnose), args.env_id, args.size, args.seeds[0])
+        record = dict(command=command, date=date, machine=machine(), diagnostics=found)
+        args.out.with_suffix(".json").write_text(json.dumps(record, indent=1))
+        print(json.dumps(found, indent=1))
+        return
+    if args.merge:
+        merge(args.merge, args.out)
+        return
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = dict(command=command, date=date, machine=machine(), args=vars(args) | {"out": str(args.out)})
     report["runs"] = []
     for seed in args.seeds:

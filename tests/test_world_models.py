@@ -4,6 +4,7 @@ state, saving, seeding, input errors, and two short learning checks (CMA-ES in t
 from __future__ import annotations
 
 import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -332,6 +333,7 @@ def test_box_actions_are_inside_the_bounds_and_log_the_losses_and_fitness(tmp_pa
         "train/vae_loss",
         "train/vae_recon_loss",
         "train/vae_kl",
+        "train/vae_active_units",
         "train/mdn_loss",
         "train/mdn_z_nll",
         "train/mdn_reward_loss",
@@ -343,6 +345,29 @@ def test_box_actions_are_inside_the_bounds_and_log_the_losses_and_fitness(tmp_pa
         "rollout/ep_rew_mean",
     ):
         assert key in header, key
+
+
+def test_a_collapsed_vae_is_reported_by_its_active_units():
+    """Burda et al.'s active units: a V fitted on CartPole-v1 states uses several latent dimensions; one whose posterior
+    mean no longer depends on the observation (the collapse measured on 64 x 64 CartPole frames, benchmarks/README.md)
+    has none, and the run warns once with the fixes."""
+    model = WorldModels(
+        "MlpPolicy", "CartPole-v1", seed=0, learning_starts=500, gradient_steps=200, rnn_gradient_steps=1,
+        n_generations=1, policy_kwargs=dict(z_dim=4, hidden_dim=8, net_arch=[32]),
+    )  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # a working V does not warn
+        model.learn(500)
+    assert model._check_active_units(200) >= 2  # what the fit logged as train/vae_active_units
+    # the encoder's mean outputs made constant: the posterior mean is the same for every observation
+    with th.no_grad():
+        model.policy.vae.encoder[-1].weight[:4] = 0.0
+    with pytest.warns(UserWarning, match=r"none of V's 4 latent dimensions is active .* Train V longer"):
+        assert model._check_active_units(1) == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # once per run
+        assert model._check_active_units(1) == 0
+    assert model.logger.name_to_value["train/vae_active_units"] == 0
 
 
 def test_save_load_round_trip_and_continue(tmp_path):

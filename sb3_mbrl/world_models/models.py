@@ -47,6 +47,10 @@ def _mlp(n_in: int, hidden: Sequence[int], n_out: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+#: Burda et al. (2016)'s activity threshold on the variance of a latent dimension's posterior mean across the data
+ACTIVITY_THRESHOLD = 0.01
+
+
 class VAE(nn.Module):
     """
     The vision model: a Gaussian posterior ``q(z | o) = N(mu(o), sigma(o)^2)`` and a decoder ``o = D(z)``, trained with
@@ -134,6 +138,23 @@ class VAE(nn.Module):
         """The posterior's ``(mu, log_std)``, each ``(N, z_dim)``, of flat observations ``(N, obs_dim)``."""
         mu, log_std = self.encoder(self.preprocess(obs)).chunk(2, dim=-1)
         return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    @th.no_grad()
+    def active_units(self, obs: th.Tensor, threshold: float = ACTIVITY_THRESHOLD, chunk: int = 256) -> int:
+        """
+        The number of active latent dimensions on ``obs`` ``(N, obs_dim)``: those whose posterior mean varies across the
+        observations with a variance above ``threshold`` (Burda et al. 2016, https://arxiv.org/abs/1509.00519, their
+        0.01). A VAE with none has collapsed: ``z`` is the prior's noise whatever the frame, so M learns noise and C
+        reads a near-constant input.
+
+        :param obs: flat observations, as stored
+        :param threshold: the variance above which a dimension counts as active
+        :param chunk: observations encoded at a time (memory)
+        """
+        if len(obs) < 2:
+            return 0
+        means = th.cat([self.encode(obs[i : i + chunk])[0] for i in range(0, len(obs), chunk)])
+        return int((means.var(0) > threshold).sum())
 
     def decode(self, z: th.Tensor) -> th.Tensor:
         """The reconstruction in the encoder's input units (``(N, C, 64, 64)`` in [0, 1], or standardised)."""

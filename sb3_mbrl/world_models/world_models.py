@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+import warnings
 from typing import Any, ClassVar, TypeVar, cast
 
 import cma
@@ -19,7 +20,7 @@ from sb3_mbrl.common.save_util import ClearLoadErrorsMixin
 from sb3_mbrl.common.sequence_replay import SequenceReplay
 from sb3_mbrl.common.utils import check_finite_transition, check_model_based_spaces, dump_rollout_logs
 from sb3_mbrl.world_models.dream_env import DreamEnv, dream_returns
-from sb3_mbrl.world_models.models import IMAGE_SIZE
+from sb3_mbrl.world_models.models import ACTIVITY_THRESHOLD, IMAGE_SIZE
 from sb3_mbrl.world_models.policies import WorldModelsPolicy, WorldModelsState
 
 SelfWorldModels = TypeVar("SelfWorldModels", bound="WorldModels")
@@ -206,6 +207,7 @@ class WorldModels(ClearLoadErrorsMixin, BaseAlgorithm):
         self._n_iterations = 0
         self._callback_stopped = False
         self._rnn_state: WorldModelsState | None = None
+        self._warned_inactive = False  # the collapsed-V warning, once per run
         if _init_setup_model:
             self._setup_model()
 
@@ -384,6 +386,35 @@ class WorldModels(ClearLoadErrorsMixin, BaseAlgorithm):
         vae.eval()
         for key, values in totals.items():
             self.logger.record(f"train/{key}", float(np.mean(values)))
+        if gradient_steps > 0:
+            self._check_active_units(gradient_steps)
+
+    def _check_active_units(self, gradient_steps: int, n_frames: int = 512) -> int:
+        """
+        Log ``train/vae_active_units`` (:meth:`VAE.active_units` on up to ``n_frames`` stored observations, evenly
+        spaced, no random draw) and warn once per run when there are none: V has collapsed and everything after it
+        reads noise.
+
+        :param gradient_steps: the VAE updates of the fit just done (for the message)
+        :param n_frames: stored observations to measure on
+        :return: the number of active latent dimensions
+        """
+        vae = self.policy.vae
+        stored = self.replay_buffer.env_size(0)
+        rows = np.unique(np.linspace(0, stored - 1, num=min(n_frames, stored)).astype(np.int64))
+        obs = th.as_tensor(self.replay_buffer.observations[rows, 0], device=self.device)
+        active = vae.active_units(obs.reshape(len(obs), -1))
+        self.logger.record("train/vae_active_units", active)
+        if active == 0 and not self._warned_inactive:
+            self._warned_inactive = True
+            warnings.warn(
+                f"WorldModels: none of V's {vae.z_dim} latent dimensions is active after a fit of {gradient_steps} VAE "
+                f"updates (the posterior mean varies across {len(rows)} stored frames by less than a variance of "
+                f"{ACTIVITY_THRESHOLD}): M and the controller will read noise. Train V longer (gradient_steps), make the "
+                "task's objects larger in the frame (crop or zoom the render), or learn from state observations.",
+                stacklevel=2,
+            )
+        return active
 
     def encode_replay(self) -> SequenceReplay:
         """The replay with each stored frame replaced by the VAE's posterior ``[mu, log_std]`` ``(2 * z_dim,)``."""
@@ -575,7 +606,7 @@ class WorldModels(ClearLoadErrorsMixin, BaseAlgorithm):
         self.replay_buffer = buffer
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_sample_rng", "_rnn_state"]
+        return [*super()._excluded_save_params(), "_sample_rng", "_rnn_state", "_warned_inactive"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.vae_optimizer", "policy.mdn_optimizer"], []
