@@ -93,6 +93,33 @@ def test_vae_shapes_and_losses():
         VAE(obs_dim=64 * 64 * 3, image_shape=(64, 64, 3), cnn_channels=[4, 4])
 
 
+def test_linear_image_output_learns_a_white_frame_where_the_sigmoid_saturates():
+    """A white 64 x 64 frame with a small dark square at one of two places (a classic-control render in miniature):
+    with the paper's sigmoid output the decoder saturates at white and stays there (the square decodes as 1.0; the
+    error plateaus at 48.2, the square's 48 values per frame); the linear output starts to draw it (measured: 0.83,
+    error 43.0 after 1,000 updates, still falling)."""
+    frames = th.full((2, 64, 64, 3), 255, dtype=th.uint8)
+    frames[0, 30:34, 10:14] = 0
+    frames[1, 30:34, 50:54] = 0
+    errors, square = {}, {}
+    for output in ("sigmoid", "linear"):
+        th.manual_seed(0)
+        vae = VAE(obs_dim=64 * 64 * 3, z_dim=4, image_shape=(64, 64, 3), cnn_channels=[4, 8, 8, 16], image_output=output)
+        optimizer = th.optim.Adam(vae.parameters(), lr=1e-3)
+        for _ in range(1000):
+            loss, recon, _ = vae.loss(frames.reshape(2, -1), kl_tolerance=0.5)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        with th.no_grad():
+            decoded = vae.decode(vae.encode(frames.reshape(2, -1))[0])
+        errors[output], square[output] = float(recon.detach()), float(decoded[0, :, 30:34, 10:14].mean())
+    assert square["sigmoid"] > 0.99 and square["linear"] < 0.95, square
+    assert errors["linear"] < errors["sigmoid"], errors
+    with pytest.raises(ValueError, match="image_output must be one of"):
+        VAE(obs_dim=64 * 64 * 3, image_shape=(64, 64, 3), image_output="relu")
+
+
 def test_mdn_rnn_shapes_nll_sampling_and_masked_loss():
     th.manual_seed(0)
     mdn = MDNRNN(z_dim=3, action_dim=2, hidden_dim=8, n_mixtures=4)
@@ -291,6 +318,22 @@ def test_learns_from_pixels_with_the_cnn_vae():
     obs = env.reset()
     actions, state = model.predict(obs, deterministic=True)
     assert actions.shape == (1,) and state[0].shape == (1, 8)
+
+
+def test_the_linear_vae_output_is_kept_by_save_and_load(tmp_path):
+    env = make_vec_env(make_pixel_env, n_envs=1, seed=0, env_kwargs=dict(env_id="CartPole-v1"))
+    kwargs = {**TINY, "gradient_steps": 2, "rnn_gradient_steps": 2, "policy_kwargs": {**TINY_POLICY, "vae_output": "linear"}}
+    model = WorldModels("CnnPolicy", env, seed=0, **kwargs)
+    assert isinstance(model.policy.vae.decoder[-1], th.nn.Identity)
+    model.learn(70)
+    model.save(tmp_path / "wm")
+    loaded = WorldModels.load(tmp_path / "wm", env=env)
+    assert loaded.policy.vae.image_output == "linear" and isinstance(loaded.policy.vae.decoder[-1], th.nn.Identity)
+    frames = th.as_tensor(model.replay_buffer.observations[:8, 0])
+    with th.no_grad():
+        before = model.policy.vae.decode(model.policy.vae.encode(frames)[0])
+        after = loaded.policy.vae.decode(loaded.policy.vae.encode(frames)[0])
+    assert th.equal(before, after)
 
 
 # ---------------------------------------------------------------------------------------------------- SB3 surface

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -49,6 +49,8 @@ def _mlp(n_in: int, hidden: Sequence[int], n_out: int) -> nn.Sequential:
 
 #: Burda et al. (2016)'s activity threshold on the variance of a latent dimension's posterior mean across the data
 ACTIVITY_THRESHOLD = 0.01
+#: the decoder's last activation for images (:class:`VAE`'s ``image_output``)
+IMAGE_OUTPUTS = ("sigmoid", "linear")
 
 
 class VAE(nn.Module):
@@ -69,6 +71,10 @@ class VAE(nn.Module):
     :param image_shape: the image shape (H, W, C) or (C, H, W); None for flat vector observations
     :param net_arch: hidden layer sizes of the MLP encoder and decoder (vectors)
     :param cnn_channels: widths of the four convolutions (images; the paper's (32, 64, 128, 256))
+    :param image_output: the decoder's last activation for images: ``"sigmoid"`` (the paper's) or ``"linear"`` (no
+        activation, as DreamerV3's decoder). On frames with a uniform white or black background (classic-control
+        renders) the sigmoid saturates there and Adam keeps pushing it, so every pixel decodes as the background; a
+        linear output has no such plateau. Its reconstructions can leave [0, 1]: clip them to display
     """
 
     obs_mean: th.Tensor
@@ -81,8 +87,12 @@ class VAE(nn.Module):
         image_shape: tuple[int, ...] | None = None,
         net_arch: Sequence[int] = (64, 64),
         cnn_channels: Sequence[int] = (32, 64, 128, 256),
+        image_output: str = "sigmoid",
     ) -> None:
         super().__init__()
+        if image_output not in IMAGE_OUTPUTS:
+            raise ValueError(f"image_output must be one of {IMAGE_OUTPUTS}, got {image_output!r}")
+        self.image_output = image_output
         self.obs_dim, self.z_dim = int(obs_dim), int(z_dim)
         self.image_shape = tuple(image_shape) if image_shape is not None else None
         self.register_buffer("obs_mean", th.zeros(self.obs_dim))
@@ -110,8 +120,14 @@ class VAE(nn.Module):
             nn.ConvTranspose2d(4 * c4, c3, 5, stride=2), nn.ReLU(),
             nn.ConvTranspose2d(c3, c2, 5, stride=2), nn.ReLU(),
             nn.ConvTranspose2d(c2, c1, 6, stride=2), nn.ReLU(),
-            nn.ConvTranspose2d(c1, n_channels, 6, stride=2), nn.Sigmoid(),
+            nn.ConvTranspose2d(c1, n_channels, 6, stride=2),
+            nn.Sigmoid() if image_output == "sigmoid" else nn.Identity(),
         )  # fmt: skip
+        if image_output == "linear":
+            last = cast(nn.ConvTranspose2d, self.decoder[-2])
+            assert last.bias is not None
+            with th.no_grad():  # start at mid-grey, as the sigmoid's output does
+                last.bias.fill_(0.5)
 
     @property
     def is_image(self) -> bool:
@@ -157,7 +173,8 @@ class VAE(nn.Module):
         return int((means.var(0) > threshold).sum())
 
     def decode(self, z: th.Tensor) -> th.Tensor:
-        """The reconstruction in the encoder's input units (``(N, C, 64, 64)`` in [0, 1], or standardised)."""
+        """The reconstruction in the encoder's input units (``(N, C, 64, 64)``: in [0, 1] with the sigmoid output; or
+        standardised vectors)."""
         return self.decoder(z)
 
     def loss(self, obs: th.Tensor, kl_tolerance: float = 0.5) -> tuple[th.Tensor, th.Tensor, th.Tensor]:

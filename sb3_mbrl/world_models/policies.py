@@ -54,6 +54,9 @@ class WorldModelsPolicy(RecurrentPredictMixin, BasePolicy):
     :param net_arch: hidden layer sizes of the VAE's MLP encoder and decoder (vector observations)
     :param cnn_channels: widths of the VAE's four convolutions (image observations; the paper's (32, 64, 128, 256))
     :param controller_net_arch: hidden layers of the controller (empty: linear, as the paper)
+    :param vae_output: the image decoder's last activation, ``"sigmoid"`` (the paper's) or ``"linear"``: use
+        ``"linear"`` on frames with a uniform background, such as classic-control renders, where the sigmoid saturates
+        and V learns nothing (:class:`~sb3_mbrl.world_models.models.VAE`'s ``image_output``)
     """
 
     state_description = "WorldModels' state is the LSTM's (h, c) tuple"
@@ -69,6 +72,7 @@ class WorldModelsPolicy(RecurrentPredictMixin, BasePolicy):
         net_arch: Sequence[int] = (64, 64),
         cnn_channels: Sequence[int] = (32, 64, 128, 256),
         controller_net_arch: Sequence[int] = (),
+        vae_output: str = "sigmoid",
     ) -> None:
         super().__init__(observation_space, action_space, squash_output=False)
         assert observation_space.shape is not None
@@ -78,6 +82,7 @@ class WorldModelsPolicy(RecurrentPredictMixin, BasePolicy):
         self.z_dim, self.hidden_dim, self.n_mixtures = int(z_dim), int(hidden_dim), int(n_mixtures)
         self.net_arch, self.cnn_channels = list(net_arch), list(cnn_channels)
         self.controller_net_arch = list(controller_net_arch)
+        self.vae_output = vae_output
         self.obs_dim = int(np.prod(observation_space.shape))
         self.discrete = isinstance(action_space, spaces.Discrete)
         if isinstance(action_space, spaces.Discrete):
@@ -85,7 +90,9 @@ class WorldModelsPolicy(RecurrentPredictMixin, BasePolicy):
         else:
             assert isinstance(action_space, spaces.Box)
             self.action_dim = int(np.prod(action_space.shape))
-        self.vae = VAE(self.obs_dim, self.z_dim, image_shape_of(observation_space), self.net_arch, self.cnn_channels)
+        self.vae = VAE(
+            self.obs_dim, self.z_dim, image_shape_of(observation_space), self.net_arch, self.cnn_channels, vae_output
+        )
         self.mdn_rnn = MDNRNN(self.z_dim, self.action_dim, self.hidden_dim, self.n_mixtures)
         self.controller = Controller(self.z_dim + self.hidden_dim, self.action_dim, self.controller_net_arch, self.discrete)
         self.vae_optimizer = th.optim.Adam(self.vae.parameters(), lr=lr_schedule(1))
@@ -100,6 +107,7 @@ class WorldModelsPolicy(RecurrentPredictMixin, BasePolicy):
             net_arch=self.net_arch,
             cnn_channels=self.cnn_channels,
             controller_net_arch=self.controller_net_arch,
+            vae_output=self.vae_output,
             lr_schedule=self._dummy_schedule,
         )
         return data
