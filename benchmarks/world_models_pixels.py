@@ -104,6 +104,39 @@ class _Random:
         return np.array([self.action_space.sample() for _ in range(len(obs))]), None
 
 
+def latent_report(
+    vae: Any, frames: np.ndarray, states: np.ndarray | None = None, mean_frame: th.Tensor | None = None
+) -> dict[str, Any]:
+    """
+    What a VAE's latent carries on ``frames`` (as stored): the active units, the spread of the posterior mean across
+    frames against the posterior's std, the reconstruction error (from the posterior mean) against that of
+    ``mean_frame`` (default: these frames' own mean), the share of decoded values saturated near white (a sigmoid
+    output pushed past its range), and, given the true ``states`` ``(N, k)``, the held-out R2 of a linear probe from
+    the posterior mean to each state column (fitted on the first half, scored on the second).
+    """
+    obs_t = th.as_tensor(frames).reshape(len(frames), -1)
+    with th.no_grad():
+        mu, log_std = vae.encode(obs_t)
+        target = vae.preprocess(obs_t)
+        decoded = vae.decode(mu)
+    mean_frame = target.mean(0) if mean_frame is None else mean_frame
+    out: dict[str, Any] = dict(
+        active_units=vae.active_units(obs_t),
+        posterior_mean_spread=float(mu.std(0).mean()),
+        posterior_std=float(log_std.exp().mean()),
+        reconstruction_error=float(((decoded - target) ** 2).flatten(1).sum(-1).mean()),
+        mean_frame_error=float(((target - mean_frame) ** 2).flatten(1).sum(-1).mean()),
+        decoded_above_0_99=float((decoded > 0.99).float().mean()),
+    )
+    if states is not None:
+        x, y = np.c_[mu.numpy(), np.ones(len(mu))], states
+        half = len(x) // 2
+        weights, *_ = np.linalg.lstsq(x[:half], y[:half], rcond=None)
+        resid = ((x[half:] @ weights - y[half:]) ** 2).sum(0)
+        out["probe_r2_of_state_from_posterior_mean"] = (1 - resid / ((y[half:] - y[half:].mean(0)) ** 2).sum(0)).tolist()
+    return out
+
+
 def diagnose(model: Any, env_id: str, size: int, seed: int, n_episodes: int = 30) -> dict[str, Any]:
     """
     What V's latent carries, on ``n_episodes`` fresh random-action episodes: the active units, the spread of the
@@ -125,28 +158,8 @@ def diagnose(model: Any, env_id: str, size: int, seed: int, n_episodes: int = 30
             obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
             done = terminated or truncated
     policy = model.policy
-    with th.no_grad():
-        obs_t = th.as_tensor(np.stack(frames)).reshape(len(frames), -1)
-        mu, log_std = policy.vae.encode(obs_t)
-        target = policy.vae.preprocess(obs_t)
-        decoded = policy.vae.decode(mu)
-    out: dict[str, Any] = dict(
-        frames=len(frames),
-        active_units=policy.vae.active_units(obs_t),
-        posterior_mean_spread=float(mu.std(0).mean()),
-        posterior_std=float(log_std.exp().mean()),
-        # V's reconstruction error (from the posterior mean) against that of the episodes' mean frame, and the share
-        # of decoded values saturated near white (a sigmoid output pushed past its range)
-        reconstruction_error=float(((decoded - target) ** 2).flatten(1).sum(-1).mean()),
-        mean_frame_error=float(((target - target.mean(0)) ** 2).flatten(1).sum(-1).mean()),
-        decoded_above_0_99=float((decoded > 0.99).float().mean()),
-    )
-    if len(states) == len(frames):
-        x, y = np.c_[mu.numpy(), np.ones(len(mu))], np.stack(states)
-        half = len(x) // 2
-        weights, *_ = np.linalg.lstsq(x[:half], y[:half], rcond=None)
-        resid = ((x[half:] @ weights - y[half:]) ** 2).sum(0)
-        out["probe_r2_of_state_from_posterior_mean"] = (1 - resid / ((y[half:] - y[half:].mean(0)) ** 2).sum(0)).tolist()
+    out: dict[str, Any] = dict(frames=len(frames))
+    out.update(latent_report(policy.vae, np.stack(frames), np.stack(states) if len(states) == len(frames) else None))
     if hasattr(model.action_space, "n"):
         n_params = policy.controller.n_params
         for action in range(int(model.action_space.n)):

@@ -36,6 +36,7 @@ from sb3_mbrl.world_models.models import VAE  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from dreamer_states import machine  # noqa: E402
+from world_models_pixels import latent_report  # noqa: E402  # the same measurements of V
 
 RESULTS = Path(__file__).resolve().parent / "results"
 ARMS = ("full-sigmoid", "full-linear", "crop-sigmoid", "crop-linear")
@@ -64,24 +65,10 @@ def collect(view: str, n_frames: int, seed: int) -> tuple[np.ndarray, np.ndarray
 
 
 def measure(vae: VAE, frames: np.ndarray, states: np.ndarray, mean_frame: th.Tensor) -> dict[str, float]:
-    obs = th.as_tensor(frames).reshape(len(frames), -1)
-    with th.no_grad():
-        mu = vae.encode(obs)[0]
-        decoded = vae.decode(mu)
-        target = vae.preprocess(obs)
-    x = np.c_[mu.numpy(), np.ones(len(mu))]
-    y = states[:, [0, 2]]
-    half = len(x) // 2
-    weights, *_ = np.linalg.lstsq(x[:half], y[:half], rcond=None)
-    r2 = 1 - ((x[half:] @ weights - y[half:]) ** 2).sum(0) / ((y[half:] - y[half:].mean(0)) ** 2).sum(0)
-    return dict(
-        reconstruction_error=float(((decoded - target) ** 2).flatten(1).sum(-1).mean()),
-        mean_frame_error=float(((target - mean_frame) ** 2).flatten(1).sum(-1).mean()),
-        active_units=vae.active_units(obs),
-        probe_r2_x=float(r2[0]),
-        probe_r2_theta=float(r2[1]),
-        decoded_above_0_99=float((decoded > 0.99).float().mean()),
-    )
+    report = latent_report(vae, frames, states[:, [0, 2]], mean_frame)
+    r2_x, r2_theta = report.pop("probe_r2_of_state_from_posterior_mean")
+    keys = ("reconstruction_error", "mean_frame_error", "active_units", "decoded_above_0_99")
+    return {**{k: report[k] for k in keys}, "probe_r2_x": r2_x, "probe_r2_theta": r2_theta}
 
 
 def run_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
