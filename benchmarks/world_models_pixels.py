@@ -68,8 +68,8 @@ class StopAfterGenerations(BaseCallback):
         return len(self.model.fitness_history) < self.n
 
 
-def make_env(env_id: str, size: int, seed: int):
-    return make_vec_env(make_pixel_env, n_envs=1, seed=seed, env_kwargs=dict(env_id=env_id, size=size))
+def make_env(env_id: str, size: int, seed: int, crop: tuple[int, int, int, int] | None = None):
+    return make_vec_env(make_pixel_env, n_envs=1, seed=seed, env_kwargs=dict(env_id=env_id, size=size, crop=crop))
 
 
 def settings_of(args: argparse.Namespace) -> dict[str, Any]:
@@ -85,14 +85,17 @@ def settings_of(args: argparse.Namespace) -> dict[str, Any]:
         n_rollouts=args.rollouts,
         temperature=args.temperature,
         dream_horizon=args.dream_horizon,
-        policy_kwargs=dict(z_dim=args.z_dim, hidden_dim=args.hidden_dim, cnn_channels=list(args.cnn_channels)),
+        policy_kwargs=dict(
+            z_dim=args.z_dim, hidden_dim=args.hidden_dim, cnn_channels=list(args.cnn_channels), vae_output=args.vae_output
+        ),
     )
 
 
-def evaluate(model: Any, env_id: str, size: int, seed: int, n_episodes: int) -> list[float]:
-    returns, _ = evaluate_policy(
-        model, make_env(env_id, size, seed + 100), n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True
-    )
+def evaluate(
+    model: Any, env_id: str, size: int, seed: int, n_episodes: int, crop: tuple[int, int, int, int] | None = None
+) -> list[float]:
+    env = make_env(env_id, size, seed + 100, crop)
+    returns, _ = evaluate_policy(model, env, n_eval_episodes=n_episodes, deterministic=True, return_episode_rewards=True)
     return [float(r) for r in returns]
 
 
@@ -137,14 +140,16 @@ def latent_report(
     return out
 
 
-def diagnose(model: Any, env_id: str, size: int, seed: int, n_episodes: int = 30) -> dict[str, Any]:
+def diagnose(
+    model: Any, env_id: str, size: int, seed: int, n_episodes: int = 30, crop: tuple[int, int, int, int] | None = None
+) -> dict[str, Any]:
     """
     What V's latent carries, on ``n_episodes`` fresh random-action episodes: the active units, the spread of the
     posterior mean across frames against the posterior's std, the held-out R2 of a linear probe from the posterior
     mean to the env's true state (where ``env.unwrapped.state`` exists, e.g. CartPole's ``(x, x_dot, theta,
     theta_dot)``), and, for Discrete actions, the dream's return of each constant action against the real one.
     """
-    env = make_pixel_env(env_id, size=size)
+    env = make_pixel_env(env_id, size=size, crop=crop)
     env.action_space.seed(seed + 200)
     frames, states, const_real = [], [], {}
     for episode in range(n_episodes):
@@ -184,14 +189,16 @@ def run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     settings = settings_of(args)
     # 1. random data, V and M, the controller evolved in the dream
     start = time.process_time()
-    dream = WorldModels("CnnPolicy", make_env(args.env_id, args.size, seed), seed=seed, controller_env="dream", **settings)
+    crop = tuple(args.crop) if args.crop else None
+    env = make_env(args.env_id, args.size, seed, crop)
+    dream = WorldModels("CnnPolicy", env, seed=seed, controller_env="dream", **settings)
     dream.learn(args.random_steps)
     dream_cpu = time.process_time() - start
     path = Path(tempfile.mkdtemp()) / "world_models_dream"
     dream.save(path)
     # 2. the same V and M, the controller evolved from scratch on real episodes
     start = time.process_time()
-    real = WorldModels.load(path, env=make_env(args.env_id, args.size, seed + 1))
+    real = WorldModels.load(path, env=make_env(args.env_id, args.size, seed + 1, crop))
     real.policy.controller.params.zero_()
     real._es, real.fitness_history = None, []
     real.controller_env, real.learning_starts, real.n_collect_episodes = "real", 0, 0
@@ -199,15 +206,16 @@ def run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     real.learn(args.real_steps, callback=StopAfterGenerations(args.generations))
     real_cpu = time.process_time() - start
     # 3. evaluation on real episodes
-    dream_returns = evaluate(dream, args.env_id, args.size, seed, args.eval_episodes)
-    real_returns = evaluate(real, args.env_id, args.size, seed, args.eval_episodes)
-    random_returns = evaluate(_Random(dream.action_space), args.env_id, args.size, seed, args.eval_episodes)
-    diagnostics = diagnose(dream, args.env_id, args.size, seed)
+    dream_returns = evaluate(dream, args.env_id, args.size, seed, args.eval_episodes, crop)
+    real_returns = evaluate(real, args.env_id, args.size, seed, args.eval_episodes, crop)
+    random_returns = evaluate(_Random(dream.action_space), args.env_id, args.size, seed, args.eval_episodes, crop)
+    diagnostics = diagnose(dream, args.env_id, args.size, seed, crop=crop)
     dream_mean, real_mean = float(np.mean(dream_returns)), float(np.mean(real_returns))
     ratio = dream_mean / real_mean if real_mean > 0 else None
     return dict(
         env_id=args.env_id,
         seed=seed,
+        crop=crop,
         settings={k: repr(v) for k, v in settings.items()},
         dream=dict(
             fitness=dream.fitness_history,
@@ -306,6 +314,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--z-dim", type=int, default=32)
     parser.add_argument("--hidden-dim", type=int, default=64)
     parser.add_argument("--cnn-channels", nargs=4, type=int, default=[32, 64, 128, 256])
+    parser.add_argument("--vae-output", default="sigmoid", choices=("sigmoid", "linear"),
+                        help="V's image output (WorldModelsPolicy(vae_output=...)); the paper's is sigmoid")
+    parser.add_argument("--crop", nargs=4, type=int, default=None, metavar=("TOP", "BOTTOM", "LEFT", "RIGHT"),
+                        help="keep this box of the render before resizing (PixelObservation(crop=...)), e.g. "
+                             "150 330 150 450 for the middle of CartPole-v1's 400 x 600 render")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=RESULTS / "world_models_pixels")
     parser.add_argument("--diagnose", type=Path, default=None, metavar="ZIP",
@@ -317,7 +330,8 @@ def main(argv: list[str] | None = None) -> None:
     command = "OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "unset") + " python " + " ".join(sys.argv)
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     if args.diagnose:
-        found = diagnose(WorldModels.load(args.diagnose), args.env_id, args.size, args.seeds[0])
+        crop = tuple(args.crop) if args.crop else None
+        found = diagnose(WorldModels.load(args.diagnose), args.env_id, args.size, args.seeds[0], crop=crop)
         record = dict(command=command, date=date, machine=machine(), diagnostics=found)
         args.out.with_suffix(".json").write_text(json.dumps(record, indent=1))
         print(json.dumps(found, indent=1))

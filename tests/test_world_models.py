@@ -307,6 +307,28 @@ def test_pixel_observation_renders_classic_control():
         assert registered.observation_space.shape == (64, 64, 3) and registered.reset(seed=0)[0].shape == (64, 64, 3)
 
 
+def test_pixel_observation_crops_the_render_before_resizing():
+    whole = make_pixel_env("CartPole-v1", size=64)
+    cropped = make_pixel_env("CartPole-v1", size=64, crop=(150, 330, 150, 450))
+    frame, frame_crop = whole.reset(seed=0)[0], cropped.reset(seed=0)[0]
+    assert frame_crop.shape == (64, 64, 3) and cropped.observation_space.contains(frame_crop)
+    # the cart and pole cover several times more of the cropped frame than of the whole render
+    dark, dark_crop = int((frame.min(-1) < 128).sum()), int((frame_crop.min(-1) < 128).sum())
+    assert dark_crop > 3 * dark > 0
+    # the crop is the render's box, resized: the same pixels as cropping a render by hand
+    from PIL import Image
+
+    render = cropped.unwrapped.render()[150:330, 150:450]
+    expected = np.asarray(Image.fromarray(render).resize((64, 64), Image.Resampling.BOX))
+    assert np.array_equal(frame_crop, expected)
+    for bad in ((10, 5, 0, 10), (0, 10, -1, 10), (0, 10, 0)):
+        with pytest.raises(ValueError, match="top, bottom, left, right"):
+            make_pixel_env("CartPole-v1", crop=bad)
+    outside = make_pixel_env("CartPole-v1", crop=(0, 1000, 0, 10))
+    with pytest.raises(ValueError, match="outside the rendered 400 x 600 frame"):
+        outside.reset(seed=0)
+
+
 def test_learns_from_pixels_with_the_cnn_vae():
     env = make_vec_env(make_pixel_env, n_envs=1, seed=0, env_kwargs=dict(env_id="CartPole-v1"))
     model = WorldModels("CnnPolicy", env, seed=0, **{**TINY, "gradient_steps": 2, "rnn_gradient_steps": 2})

@@ -412,7 +412,7 @@ class WorldModels(ClearLoadErrorsMixin, BaseAlgorithm):
                 f"updates (the posterior mean varies across {len(rows)} stored frames by less than a variance of "
                 f"{ACTIVITY_THRESHOLD}): M and the controller will read noise. Train V longer (gradient_steps); on frames "
                 "with a uniform background use policy_kwargs=dict(vae_output='linear') (the sigmoid output saturates "
-                "there); make the task's objects larger in the frame (crop or zoom the render); or learn from states.",
+                "there); make the task's objects larger in the frame (e.g. PixelObservation(crop=...)); or learn from states.",
                 stacklevel=2,
             )
         return active
