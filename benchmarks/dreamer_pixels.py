@@ -1,8 +1,9 @@
 """
-Dreamer from pixels on a rendered classic-control task (issue 18): Pendulum-v1 seen only as 64 x 64 RGB frames
-(:func:`sb3_mbrl.common.envs.make_pixel_env`; one frame shows the angle, not the angular velocity, which the RSSM's
-recurrent state has to infer), against a uniformly random policy and against Dreamer from the state vector with the
-same settings (those of ``dreamer_states.py``'s Pendulum-v1 task).
+Dreamer from pixels on a rendered classic-control task (issue 18): Pendulum-v1 (or ``--env-id CartPole-v1``) seen
+only as 64 x 64 RGB frames (:func:`sb3_mbrl.common.envs.make_pixel_env`, optionally a ``--crop`` of the render; one
+frame shows the angle, not the angular velocity, which the RSSM's recurrent state has to infer), against a uniformly
+random policy and against Dreamer from the state vector with the same settings (those of ``dreamer_states.py``'s task,
+updated by ``--dreamer-kwargs``).
 
 Arms:
 
@@ -20,6 +21,8 @@ Run::
 
     OMP_NUM_THREADS=1 python benchmarks/dreamer_pixels.py --arms pixels states random --seeds 0 1 2
     python benchmarks/dreamer_pixels.py --report
+    OMP_NUM_THREADS=1 python benchmarks/dreamer_pixels.py --env-id CartPole-v1 --crop 150 330 150 450 \
+        --dreamer-kwargs '{"cont_pos_weight": 10}' --arms pixels random --seeds 0     # -> results/dreamer_pixels_cartpole
     OMP_NUM_THREADS=1 python benchmarks/dreamer_pixels.py --arms pixels --seeds 0 --steps 300 --eval-freq 200 \\
         --out-dir /tmp/dreamer_pixels_smoke                                                  # smoke run
 """
@@ -50,24 +53,31 @@ from sb3_mbrl import Dreamer  # noqa: E402
 from sb3_mbrl.common.envs import make_pixel_env  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
-ENV_ID = "Pendulum-v1"
 STEPS = 20_000
-#: dreamer_states.py's Pendulum-v1 settings, for both arms
-SETTINGS: dict[str, Any] = dict(TASKS[ENV_ID]["dreamer"])
 
 
-def make_env(arm: str) -> gym.Env:
-    return make_pixel_env(ENV_ID, size=64) if arm == "pixels" else gym.make(ENV_ID)
+def make_env(arm: str, env_id: str, crop: tuple[int, int, int, int] | None = None) -> gym.Env:
+    return make_pixel_env(env_id, size=64, crop=crop) if arm == "pixels" else gym.make(env_id)
 
 
-def run_dreamer(arm: str, seed: int, steps: int, eval_freq: int, log_dir: Path | None) -> dict[str, Any]:
+def run_dreamer(
+    arm: str,
+    seed: int,
+    steps: int,
+    eval_freq: int,
+    log_dir: Path | None,
+    env_id: str = "Pendulum-v1",
+    crop: tuple[int, int, int, int] | None = None,
+    dreamer_kwargs: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     th.manual_seed(seed)
-    model = Dreamer("MlpPolicy", make_env(arm), seed=seed, **SETTINGS)
+    settings: dict[str, Any] = {**TASKS[env_id]["dreamer"], **(dreamer_kwargs or {})}  # dreamer_states.py's task
+    model = Dreamer("MlpPolicy", make_env(arm, env_id, crop), seed=seed, **settings)
     if log_dir is not None:
         model.set_logger(configure(str(log_dir / f"{arm}_seed{seed}"), ["csv"]))
     start_cpu, start_wall = time.process_time(), time.time()
     clock = CpuClock(start_cpu)
-    monitor = Monitor(make_env(arm))
+    monitor = Monitor(make_env(arm, env_id, crop))
     monitor.reset(seed=seed + 100)
     # the same wrappers as the training env (SB3 transposes image frames to channels first)
     eval_env = VecTransposeImage(DummyVecEnv([lambda: monitor])) if arm == "pixels" else DummyVecEnv([lambda: monitor])
@@ -77,7 +87,9 @@ def run_dreamer(arm: str, seed: int, steps: int, eval_freq: int, log_dir: Path |
     return dict(
         arm=arm,
         seed=seed,
-        settings={k: repr(v) for k, v in SETTINGS.items()},
+        env_id=env_id,
+        crop=list(crop) if crop and arm == "pixels" else None,
+        settings={k: repr(v) for k, v in settings.items()},
         cnn_depth=model.policy.cnn_depth if model.policy.is_image else None,
         observation_space=repr(model.observation_space),
         timesteps=[int(t) for t in evaluation.evaluations_timesteps],
@@ -89,8 +101,8 @@ def run_dreamer(arm: str, seed: int, steps: int, eval_freq: int, log_dir: Path |
     )
 
 
-def run_random(seed: int, n_episodes: int = 10) -> dict[str, Any]:
-    env = make_env("states")
+def run_random(seed: int, env_id: str = "Pendulum-v1", n_episodes: int = 10) -> dict[str, Any]:
+    env = make_env("states", env_id)
     env.action_space.seed(seed)
     returns = []
     for episode in range(n_episodes):
@@ -100,15 +112,20 @@ def run_random(seed: int, n_episodes: int = 10) -> dict[str, Any]:
             _, reward, terminated, truncated, _ = env.step(env.action_space.sample())
             total, done = total + float(reward), terminated or truncated
         returns.append(total)
-    return dict(arm="random", seed=seed, episode_returns=returns, mean=float(np.mean(returns)))
+    return dict(arm="random", seed=seed, env_id=env_id, episode_returns=returns, mean=float(np.mean(returns)))
 
 
 def report(out_dir: Path, out: Path) -> None:
     runs = [json.loads(p.read_text()) for p in sorted(out_dir.glob("*.json"))]
     if not runs:
         raise SystemExit(f"no runs under {out_dir}")
+    env_id = runs[0].get("env_id", "Pendulum-v1")  # runs before --env-id: Pendulum-v1
+    target = float(TASKS[env_id]["target"])
+    crops = sorted({str(r.get("crop")) for r in runs if r["arm"] == "pixels"})
     summary: dict[str, Any] = dict(
-        task=f"{ENV_ID} from 64 x 64 RGB frames (pixels) vs its state vector (states), Dreamer with the same settings",
+        task=f"{env_id} from 64 x 64 RGB frames (pixels; crop {', '.join(crops)}) vs its state vector (states), "
+        "Dreamer with the same settings",
+        target=target,
         commands=sorted({r["command"] for r in runs}),
         runs=runs,
     )
@@ -121,8 +138,8 @@ def report(out_dir: Path, out: Path) -> None:
                 f"seed{r['seed']}": dict(
                     final=r["eval_means"][-1],
                     best=max(r["eval_means"]),
-                    first_at_minus_250=next(
-                        (t for t, m in zip(r["timesteps"], r["eval_means"], strict=True) if m >= -250), None
+                    first_at_target=next(
+                        (t for t, m in zip(r["timesteps"], r["eval_means"], strict=True) if m >= target), None
                     ),
                     cpu_minutes=r["total_cpu_seconds"] / 60,
                 )
@@ -143,7 +160,7 @@ def report(out_dir: Path, out: Path) -> None:
                     label=f"Dreamer from {r['arm']} (seed {r['seed']})")  # fmt: skip
     if summary["random_mean"] is not None:
         ax.axhline(summary["random_mean"], color="grey", linestyle="--", label="random policy")
-    ax.set(title=f"Dreamer on {ENV_ID}: 64 x 64 frames vs state vector", xlabel="env steps",
+    ax.set(title=f"Dreamer on {env_id}: 64 x 64 frames vs state vector", xlabel="env steps",
            ylabel="mean return, 10 deterministic episodes")  # fmt: skip
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -156,12 +173,21 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--arms", nargs="+", default=["pixels", "states", "random"], choices=["pixels", "states", "random"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    parser.add_argument("--env-id", default="Pendulum-v1", choices=("Pendulum-v1", "CartPole-v1"))
+    parser.add_argument("--crop", nargs=4, type=int, default=None, metavar=("TOP", "BOTTOM", "LEFT", "RIGHT"),
+                        help="keep this box of the render before resizing (make_pixel_env(crop=...))")
+    parser.add_argument("--dreamer-kwargs", type=json.loads, default={}, help="JSON: Dreamer arguments to update")
     parser.add_argument("--steps", type=int, default=STEPS)
     parser.add_argument("--eval-freq", type=int, default=2000)
-    parser.add_argument("--out-dir", type=Path, default=RESULTS / "dreamer_pixels")
+    parser.add_argument("--out-dir", type=Path, default=None,
+                        help="default results/dreamer_pixels (Pendulum-v1) or results/dreamer_pixels_cartpole")
     parser.add_argument("--log-dir", type=Path, default=None, help="write each run's training losses (CSV) here")
     parser.add_argument("--report", action="store_true", help="merge the runs of --out-dir into the summary JSON + PNG")
     args = parser.parse_args(argv)
+    if args.out_dir is None:
+        suffix = "" if args.env_id == "Pendulum-v1" else "_" + args.env_id.split("-")[0].lower()
+        args.out_dir = RESULTS / f"dreamer_pixels{suffix}"
+    crop = tuple(args.crop) if args.crop else None
     if args.report:
         report(args.out_dir, args.out_dir.parent / args.out_dir.name)
         return
@@ -171,9 +197,11 @@ def main(argv: list[str] | None = None) -> None:
     for arm in args.arms:
         for seed in args.seeds:
             if arm == "random":
-                result = run_random(seed)
+                result = run_random(seed, args.env_id)
             else:
-                result = run_dreamer(arm, seed, args.steps, args.eval_freq, args.log_dir)
+                result = run_dreamer(
+                    arm, seed, args.steps, args.eval_freq, args.log_dir, args.env_id, crop, args.dreamer_kwargs
+                )
             result.update(
                 command=command,
                 date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
