@@ -163,8 +163,11 @@ def diagnose(
             obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
             done = terminated or truncated
     policy = model.policy
+    stacked = np.stack(frames)
+    if policy.vae.channels_first:  # the agent stores SB3's channels-first frames (VecTransposeImage); the env gives HWC
+        stacked = stacked.transpose(0, 3, 1, 2)
     out: dict[str, Any] = dict(frames=len(frames))
-    out.update(latent_report(policy.vae, np.stack(frames), np.stack(states) if len(states) == len(frames) else None))
+    out.update(latent_report(policy.vae, stacked, np.stack(states) if len(states) == len(frames) else None))
     if hasattr(model.action_space, "n"):
         n_params = policy.controller.n_params
         for action in range(int(model.action_space.n)):
@@ -192,6 +195,8 @@ def run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     crop = tuple(args.crop) if args.crop else None
     env = make_env(args.env_id, args.size, seed, crop)
     dream = WorldModels("CnnPolicy", env, seed=seed, controller_env="dream", **settings)
+    if args.dream_generations is not None:  # more generations in the dream (no real steps) than in the real search
+        dream.n_generations = args.dream_generations
     dream.learn(args.random_steps)
     dream_cpu = time.process_time() - start
     path = Path(tempfile.mkdtemp()) / "world_models_dream"
@@ -267,11 +272,24 @@ def plot(report: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def merge(paths: list[Path], out: Path) -> None:
+def merge(paths: list[Path], out: Path, diagnoses: list[Path] | None = None, extensions: list[Path] | None = None) -> None:
     """Merge the runs of several result files (one process per seed) into ``out``'s JSON + PNG, keeping each
-    file's command, date and machine; the summary gives the dream / real ratio per seed."""
+    file's command, date and machine; the summary gives the dream / real ratio per seed. ``diagnoses`` (``--diagnose``
+    records of the runs' saved agents) replace the runs' own diagnostics of the same seed (those of runs before the
+    channel-order fix of 2026-12-25 read the frames in the wrong layout); ``extensions`` (``--extend-dream`` records)
+    are added to their seed's run."""
     parts = [json.loads(Path(p).read_text()) for p in paths]
     runs = sorted((r for part in parts for r in part["runs"]), key=lambda r: r["seed"])
+    for path in diagnoses or []:
+        record = json.loads(Path(path).read_text())
+        for r in runs:
+            if r["seed"] == record["seed"]:
+                r["diagnostics"] = record["diagnostics"] | {"source": record["command"]}
+    for path in extensions or []:
+        record = json.loads(Path(path).read_text())
+        for r in runs:
+            if r["seed"] == record["seed"]:
+                r["dream_extended"] = record
     ratios = [r["dream_over_real"] for r in runs]
     report: dict[str, Any] = dict(
         command=" ; ".join(part["command"] for part in parts),
@@ -288,10 +306,47 @@ def merge(paths: list[Path], out: Path) -> None:
             seeds_meeting_target=sum(bool(r["target_met"]) for r in runs),
         ),
     )
+    if any("dream_extended" in r for r in runs):
+        report["summary"]["dream_extended"] = {
+            f"seed{r['seed']}": {
+                str(e["generations"]): dict(eval_mean=e["eval_mean"], over_the_real_trained=e["eval_mean"]
+                                            / r["real"]["eval_mean"] if r["real"]["eval_mean"] > 0 else None)
+                for e in r["dream_extended"]["evaluations"]
+            }
+            for r in runs
+            if "dream_extended" in r
+        }
+        report["summary"]["dream_extended_note"] = (
+            "the dream-trained controller's real return after N dream generations (continued from the saved agent), "
+            "over the real-trained controller's of the same seed (its --generations real generations)"
+        )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".json").write_text(json.dumps(report, indent=1))
     plot(report, out.with_suffix(".png"))
     print(json.dumps(report["summary"], indent=1))
+
+
+def extend_dream(
+    path: Path, total: int, checkpoints: list[int], env_id: str, size: int, crop: tuple[int, int, int, int] | None,
+    n_episodes: int,
+) -> dict[str, Any]:
+    """
+    Continue a saved dream-trained agent's CMA-ES search inside its dream (V and M unchanged, no real step) up to
+    ``total`` generations, evaluating its controller on the script's real evaluation episodes at each checkpoint.
+    """
+    model = WorldModels.load(path)
+    seed = int(model.seed) if model.seed is not None else 0
+    start, evaluations = time.process_time(), []
+    for checkpoint in sorted(set(checkpoints) | {total}):
+        if checkpoint > len(model.fitness_history):
+            model.evolve(checkpoint - len(model.fitness_history))
+        if checkpoint >= len(model.fitness_history) or checkpoint == total:
+            returns = evaluate(model, env_id, size, seed, n_episodes, crop)
+            evaluations.append(dict(generations=len(model.fitness_history), eval_returns=returns,
+                                    eval_mean=float(np.mean(returns)), cpu_seconds=time.process_time() - start))
+            print(f"seed {seed}: {len(model.fitness_history)} dream generations, real return {np.mean(returns):.1f}",
+                  flush=True)
+    return dict(seed=seed, source=str(path), fitness=model.fitness_history, evaluations=evaluations)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -319,6 +374,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--crop", nargs=4, type=int, default=None, metavar=("TOP", "BOTTOM", "LEFT", "RIGHT"),
                         help="keep this box of the render before resizing (PixelObservation(crop=...)), e.g. "
                              "150 330 150 450 for the middle of CartPole-v1's 400 x 600 render")
+    parser.add_argument("--dream-generations", type=int, default=None,
+                        help="CMA-ES generations of the dream search (default: --generations, as the real search)")
+    parser.add_argument("--extend-dream", type=Path, default=None, metavar="ZIP",
+                        help="continue a saved dream agent's search in the dream to --dream-generations, evaluating at "
+                             "--checkpoints (with --crop as it was trained); stop")
+    parser.add_argument("--checkpoints", nargs="+", type=int, default=[])
+    parser.add_argument("--diagnoses", nargs="+", type=Path, default=None, metavar="JSON",
+                        help="with --merge: --diagnose records replacing the runs' diagnostics of their seed")
+    parser.add_argument("--extensions", nargs="+", type=Path, default=None, metavar="JSON",
+                        help="with --merge: --extend-dream records added to their seed's run")
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", type=Path, default=RESULTS / "world_models_pixels")
     parser.add_argument("--diagnose", type=Path, default=None, metavar="ZIP",
@@ -332,12 +397,20 @@ def main(argv: list[str] | None = None) -> None:
     if args.diagnose:
         crop = tuple(args.crop) if args.crop else None
         found = diagnose(WorldModels.load(args.diagnose), args.env_id, args.size, args.seeds[0], crop=crop)
-        record = dict(command=command, date=date, machine=machine(), diagnostics=found)
+        record = dict(command=command, date=date, machine=machine(), seed=args.seeds[0], diagnostics=found)
         args.out.with_suffix(".json").write_text(json.dumps(record, indent=1))
         print(json.dumps(found, indent=1))
         return
     if args.merge:
-        merge(args.merge, args.out)
+        merge(args.merge, args.out, args.diagnoses, args.extensions)
+        return
+    if args.extend_dream:
+        crop = tuple(args.crop) if args.crop else None
+        total = args.dream_generations or args.generations
+        found = extend_dream(args.extend_dream, total, args.checkpoints, args.env_id, args.size, crop, args.eval_episodes)
+        record = dict(command=command, date=date, machine=machine(), **found)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.with_suffix(".json").write_text(json.dumps(record, indent=1))
         return
     args.out.parent.mkdir(parents=True, exist_ok=True)
     report: dict[str, Any] = dict(command=command, date=date, machine=machine(), args=vars(args) | {"out": str(args.out)})

@@ -460,6 +460,11 @@ def test_save_load_round_trip_and_continue(tmp_path):
     gym_check_env(loaded.make_dream_env(max_episode_steps=5), skip_render_check=True)
     loaded.learn(60, reset_num_timesteps=False)
     assert loaded.num_timesteps == 210 and len(loaded.fitness_history) > len(model.fitness_history)
+    # a loaded agent's search continues outside learn() too (SB3 makes its logger only when learning starts)
+    fresh = WorldModels.load(tmp_path / "wm")
+    n_before = len(fresh.fitness_history)
+    fresh.evolve(2)
+    assert len(fresh.fitness_history) == n_before + 2 and not np.array_equal(fresh._es.mean, model._es.mean)
 
 
 @pytest.mark.parametrize("controller_env", ["real", "dream"])

@@ -11,6 +11,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.base_class import BaseAlgorithm, maybe_make_env
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import configure
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
@@ -372,6 +373,7 @@ class WorldModels(ClearLoadErrorsMixin, BaseAlgorithm):
         :param gradient_steps: number of updates
         :param batch_size: frames per update
         """
+        self._ensure_logger()
         vae = self.policy.vae
         vae.set_normalizer(self.replay_buffer.observations[self._stored_rows(self.replay_buffer), 0])
         self._update_learning_rate([self.policy.vae_optimizer])
@@ -435,6 +437,7 @@ class WorldModels(ClearLoadErrorsMixin, BaseAlgorithm):
         :param gradient_steps: number of updates
         :param batch_size: sequences per update
         """
+        self._ensure_logger()
         latents = self.encode_replay()
         rows = self._stored_rows(latents)
         self._start_latents = latents.observations[rows, 0][latents.is_first[rows, 0]].copy()
@@ -476,6 +479,12 @@ class WorldModels(ClearLoadErrorsMixin, BaseAlgorithm):
 
     # ------------------------------------------------------------------ C
 
+    def _ensure_logger(self) -> None:
+        """A silent logger when :meth:`train_vae`, :meth:`train_mdn_rnn` or :meth:`evolve` is called outside
+        :meth:`learn` (e.g. on a loaded agent): SB3 creates its logger only when learning starts."""
+        if not hasattr(self, "_logger"):
+            self.set_logger(configure(folder=None, format_strings=[]))
+
     def evolve(self, n_generations: int, total_timesteps: int | None = None, callback: MaybeCallback = None) -> bool:
         """
         ``n_generations`` CMA-ES generations of the controller (the search resumes where the last call left it); the
@@ -487,6 +496,7 @@ class WorldModels(ClearLoadErrorsMixin, BaseAlgorithm):
         :return: whether training goes on (False: the real-step budget was reached or a callback returned False; the
             unfinished generation is dropped)
         """
+        self._ensure_logger()
         controller = self.policy.controller
         if self._es is None:
             # seed=nan: CMA-ES draws from numpy's global generator, which set_random_seed seeds
