@@ -329,13 +329,20 @@ def merge(paths: list[Path], out: Path, diagnoses: list[Path] | None = None, ext
 def extend_dream(
     path: Path, total: int, checkpoints: list[int], env_id: str, size: int, crop: tuple[int, int, int, int] | None,
     n_episodes: int,
+    restart_temperature: float | None = None,
 ) -> dict[str, Any]:
     """
     Continue a saved dream-trained agent's CMA-ES search inside its dream (V and M unchanged, no real step) up to
     ``total`` generations, evaluating its controller on the script's real evaluation episodes at each checkpoint.
+    With ``restart_temperature`` the search restarts from a zero controller (as the run's) in a dream of that
+    temperature instead.
     """
     model = WorldModels.load(path)
     seed = int(model.seed) if model.seed is not None else 0
+    if restart_temperature is not None:
+        model.set_random_seed(seed)  # the CMA-ES draws from numpy's global generator
+        model.policy.controller.params.zero_()
+        model._es, model.fitness_history, model.temperature = None, [], float(restart_temperature)
     start, evaluations = time.process_time(), []
     for checkpoint in sorted(set(checkpoints) | {total}):
         if checkpoint > len(model.fitness_history):
@@ -346,7 +353,10 @@ def extend_dream(
                                     eval_mean=float(np.mean(returns)), cpu_seconds=time.process_time() - start))
             print(f"seed {seed}: {len(model.fitness_history)} dream generations, real return {np.mean(returns):.1f}",
                   flush=True)
-    return dict(seed=seed, source=str(path), fitness=model.fitness_history, evaluations=evaluations)
+    return dict(
+        seed=seed, source=str(path), temperature=model.temperature, restarted=restart_temperature is not None,
+        fitness=model.fitness_history, evaluations=evaluations,
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -380,6 +390,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="continue a saved dream agent's search in the dream to --dream-generations, evaluating at "
                              "--checkpoints (with --crop as it was trained); stop")
     parser.add_argument("--checkpoints", nargs="+", type=int, default=[])
+    parser.add_argument("--restart-temperature", type=float, default=None,
+                        help="with --extend-dream: restart the dream search from zero in a dream of this temperature")
     parser.add_argument("--diagnoses", nargs="+", type=Path, default=None, metavar="JSON",
                         help="with --merge: --diagnose records replacing the runs' diagnostics of their seed")
     parser.add_argument("--extensions", nargs="+", type=Path, default=None, metavar="JSON",
@@ -407,7 +419,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.extend_dream:
         crop = tuple(args.crop) if args.crop else None
         total = args.dream_generations or args.generations
-        found = extend_dream(args.extend_dream, total, args.checkpoints, args.env_id, args.size, crop, args.eval_episodes)
+        found = extend_dream(
+            args.extend_dream, total, args.checkpoints, args.env_id, args.size, crop, args.eval_episodes,
+            args.restart_temperature,
+        )
         record = dict(command=command, date=date, machine=machine(), **found)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.with_suffix(".json").write_text(json.dumps(record, indent=1))
