@@ -465,6 +465,7 @@ def test_save_load_round_trip_and_continue(tmp_path):
     n_before = len(fresh.fitness_history)
     fresh.evolve(2)
     assert len(fresh.fitness_history) == n_before + 2 and not np.array_equal(fresh._es.mean, model._es.mean)
+    assert not fresh._custom_logger  # a later learn() still configures SB3's own logger
 
 
 @pytest.mark.parametrize("controller_env", ["real", "dream"])

@@ -481,9 +481,10 @@ class WorldModels(ClearLoadErrorsMixin, BaseAlgorithm):
 
     def _ensure_logger(self) -> None:
         """A silent logger when :meth:`train_vae`, :meth:`train_mdn_rnn` or :meth:`evolve` is called outside
-        :meth:`learn` (e.g. on a loaded agent): SB3 creates its logger only when learning starts."""
+        :meth:`learn` (e.g. on a loaded agent): SB3 creates its logger only when learning starts. Not
+        :meth:`set_logger`, which would mark it custom and keep a later :meth:`learn` from making its own."""
         if not hasattr(self, "_logger"):
-            self.set_logger(configure(folder=None, format_strings=[]))
+            self._logger = configure(folder=None, format_strings=[])
 
     def evolve(self, n_generations: int, total_timesteps: int | None = None, callback: MaybeCallback = None) -> bool:
         """
