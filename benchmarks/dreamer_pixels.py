@@ -21,7 +21,7 @@ Run::
 
     OMP_NUM_THREADS=1 python benchmarks/dreamer_pixels.py --arms pixels states random --seeds 0 1 2
     python benchmarks/dreamer_pixels.py --report
-    OMP_NUM_THREADS=1 python benchmarks/dreamer_pixels.py --env-id CartPole-v1 --crop 150 330 150 450 \
+    OMP_NUM_THREADS=1 python benchmarks/dreamer_pixels.py --env-id CartPole-v1 --crop 150 330 150 450 \\
         --dreamer-kwargs '{"cont_pos_weight": 10}' --arms pixels random --seeds 0     # -> results/dreamer_pixels_cartpole
     OMP_NUM_THREADS=1 python benchmarks/dreamer_pixels.py --arms pixels --seeds 0 --steps 300 --eval-freq 200 \\
         --out-dir /tmp/dreamer_pixels_smoke                                                  # smoke run

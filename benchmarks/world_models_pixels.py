@@ -192,7 +192,7 @@ def run(args: argparse.Namespace, seed: int) -> dict[str, Any]:
     settings = settings_of(args)
     # 1. random data, V and M, the controller evolved in the dream
     start = time.process_time()
-    crop = tuple(args.crop) if args.crop else None
+    crop = args.crop  # a tuple or None (main)
     env = make_env(args.env_id, args.size, seed, crop)
     dream = WorldModels("CnnPolicy", env, seed=seed, controller_env="dream", **settings)
     if args.dream_generations is not None:  # more generations in the dream (no real steps) than in the real search
@@ -403,11 +403,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--merge", nargs="+", type=Path, default=None, metavar="JSON",
                         help="merge the runs of these result files (e.g. one process per seed) into --out, then stop")
     args = parser.parse_args(argv)
+    args.crop = tuple(args.crop) if args.crop else None
+    crop = args.crop
     th.set_num_threads(1)
     command = "OMP_NUM_THREADS=" + os.environ.get("OMP_NUM_THREADS", "unset") + " python " + " ".join(sys.argv)
     date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     if args.diagnose:
-        crop = tuple(args.crop) if args.crop else None
         found = diagnose(WorldModels.load(args.diagnose), args.env_id, args.size, args.seeds[0], crop=crop)
         record = dict(command=command, date=date, machine=machine(), seed=args.seeds[0], diagnostics=found)
         args.out.with_suffix(".json").write_text(json.dumps(record, indent=1))
@@ -417,7 +418,6 @@ def main(argv: list[str] | None = None) -> None:
         merge(args.merge, args.out, args.diagnoses, args.extensions)
         return
     if args.extend_dream:
-        crop = tuple(args.crop) if args.crop else None
         total = args.dream_generations or args.generations
         found = extend_dream(
             args.extend_dream, total, args.checkpoints, args.env_id, args.size, crop, args.eval_episodes,
